@@ -1,0 +1,278 @@
+"""One configuration tree for the whole system, loadable from YAML or TOML and overridable from the CLI.
+
+Each section is a frozen dataclass. Constraints live in the field metadata (``choices``, ``min``, ``max``)
+and are checked at construction, so a bad value fails at load time with the dotted field name, the bad
+value and what is allowed::
+
+    cfg = load_config("my.yaml", overrides=["tracking.ema_alpha=0.3"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from camteleop.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def _opt(default: Any, *, choices: Sequence[Any] | None = None, min: float | None = None,
+         max: float | None = None, doc: str = "") -> Any:
+    meta: dict[str, Any] = {"doc": doc}
+    if choices is not None:
+        meta["choices"] = tuple(choices)
+    if min is not None:
+        meta["min"] = min
+    if max is not None:
+        meta["max"] = max
+    return field(default=default, metadata=meta)
+
+
+class _Section:
+    """Base of every config section: type and constraint checks at construction."""
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            value = _coerce(value, hints[f.name], f.name)
+            object.__setattr__(self, f.name, value)
+            _check_constraints(f, value, f.name)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, name: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; convert lossless cases (int -> float, list -> tuple)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, name)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{name}: bad value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{name}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{name}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}: {value!r}")
+        return tuple(_coerce(v, a, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if isinstance(value, Mapping):
+            return _build(tp, value, name)
+        raise ConfigError(f"{name}: expected a section (mapping), got {value!r}")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{name}: expected a number, got {value!r}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{name}: expected an integer, got {value!r}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{name}: expected a string, got {value!r}")
+    if isinstance(value, tp):
+        return value
+    raise ConfigError(f"{name}: expected {_type_name(tp)}, got {value!r}")
+
+
+def _check_constraints(f: dataclasses.Field[Any], value: Any, name: str) -> None:
+    meta = f.metadata
+    if value is None:
+        return
+    if "choices" in meta and value not in meta["choices"]:
+        allowed = ", ".join(repr(c) for c in meta["choices"])
+        raise ConfigError(f"{name}: {value!r} is not allowed; choose one of {allowed}")
+    if "min" in meta and value < meta["min"]:
+        raise ConfigError(f"{name}: {value!r} is below the minimum {meta['min']}")
+    if "max" in meta and value > meta["max"]:
+        raise ConfigError(f"{name}: {value!r} is above the maximum {meta['max']}")
+
+
+def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = prefix or "config"
+        raise ConfigError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(names)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for key, value in data.items():
+        full = f"{prefix}.{key}" if prefix else key
+        kwargs[key] = _coerce(value, hints[key], full)
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        msg = str(exc)
+        raise ConfigError(f"{prefix}.{msg}" if prefix else msg) from None
+
+
+@dataclass(frozen=True)
+class CameraConfig(_Section):
+    """Where frames come from."""
+
+    source: str = _opt("synthetic", choices=("synthetic", "recorded", "realsense", "webcam"),
+                       doc="frame source kind")
+    path: str | None = _opt(None, doc="recording folder/video/.bag for 'recorded' or 'realsense' playback")
+    intrinsics_file: str | None = _opt(None, doc="intrinsics JSON for recorded/webcam sources")
+    width: int = _opt(640, min=16, max=4096)
+    height: int = _opt(480, min=16, max=4096)
+    fps: int = _opt(30, min=1, max=300)
+    device: int = _opt(0, min=0, doc="webcam index")
+    serial: str | None = _opt(None, doc="RealSense serial number (None: first device)")
+    realtime: bool = _opt(True, doc="play recordings at their recorded rate (False: as fast as possible)")
+    loop: bool = _opt(False, doc="restart recordings at the end")
+    timeout_s: float = _opt(1.0, min=0.01, max=60.0, doc="no frame for this long -> CameraTimeoutError")
+    depth_scale_m: float = _opt(0.001, min=1e-6, max=1.0, doc="metres per unit of 16-bit depth PNGs")
+
+
+@dataclass(frozen=True)
+class MarkerConfig(_Section):
+    """The ArUco marker that defines the operator frame."""
+
+    dictionary: str = _opt("DICT_4X4_50", choices=(
+        "DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000", "DICT_5X5_50", "DICT_5X5_100",
+        "DICT_5X5_250", "DICT_5X5_1000", "DICT_6X6_50", "DICT_6X6_100", "DICT_6X6_250", "DICT_6X6_1000",
+        "DICT_7X7_50", "DICT_7X7_100", "DICT_7X7_250", "DICT_7X7_1000", "DICT_ARUCO_ORIGINAL"))
+    marker_id: int = _opt(0, min=0, max=1023)
+    size_m: float = _opt(0.20, min=0.005, max=5.0, doc="marker side length, metres")
+    frames: int = _opt(10, min=1, max=1000, doc="frames averaged for a calibration")
+    max_reprojection_px: float = _opt(2.0, min=0.01, max=50.0, doc="per-frame outlier threshold")
+    moved_threshold_m: float = _opt(0.02, min=0.0001, max=1.0, doc="re-check: warn above this shift")
+    moved_threshold_deg: float = _opt(2.0, min=0.01, max=90.0, doc="re-check: warn above this rotation")
+    calibration_file: str | None = _opt(None, doc="load camera_T_marker from this file instead")
+
+
+@dataclass(frozen=True)
+class TrackingConfig(_Section):
+    """Wrist and hand tracking."""
+
+    wrist_source: str = _opt("pose", choices=("pose", "hand"), doc="MediaPipe Pose wrist or hand landmark 0")
+    side: str = _opt("right", choices=("right", "left"), doc="which of the operator's arms drives the robot")
+    mirrored: bool = _opt(False, doc="the image is mirrored (selfie view): swap handedness")
+    run_hands: bool = _opt(True, doc="run MediaPipe Hands for gestures and roll")
+    visibility_min: float = _opt(0.5, min=0.0, max=1.0)
+    hand_score_min: float = _opt(0.5, min=0.0, max=1.0)
+    depth_window_px: int = _opt(5, min=1, max=51, doc="odd side of the depth median window")
+    depth_min_m: float = _opt(0.2, min=0.0, max=20.0)
+    depth_max_m: float = _opt(6.0, min=0.1, max=50.0)
+    jump_max_m: float = _opt(0.25, min=0.001, max=10.0, doc="reject updates jumping further than this")
+    marker_range_max_m: float = _opt(3.0, min=0.01, max=50.0, doc="reject points further from the marker")
+    ema_alpha: float = _opt(0.5, min=0.0, max=1.0, doc="weight of the new sample (1 = no smoothing)")
+    lost_after_frames: int = _opt(5, min=1, max=1000, doc="rejected/missing frames until the track is lost")
+    roll_min_sin: float = _opt(0.35, min=0.0, max=1.0,
+                               doc="palm normal's sideways share below which the roll is ill-conditioned")
+    concurrent: bool = _opt(True, doc="run pose and hands in two threads")
+
+
+@dataclass(frozen=True)
+class GestureConfig(_Section):
+    """Gesture classification and debouncing."""
+
+    stable_frames: int = _opt(3, min=1, max=300, doc="frames a gesture must persist to count")
+    min_confidence: float = _opt(0.5, min=0.0, max=1.0, doc="below this a reading counts as 'unknown'")
+
+
+@dataclass(frozen=True)
+class Config(_Section):
+    """The root of the configuration tree."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    marker: MarkerConfig = field(default_factory=MarkerConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    gestures: GestureConfig = field(default_factory=GestureConfig)
+    log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def _read_file(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc}") from None
+    try:
+        if path.suffix.lower() == ".toml":
+            data: Any = tomllib.loads(text)
+        elif path.suffix.lower() in (".yaml", ".yml"):
+            data = yaml.safe_load(text) or {}
+        else:
+            raise ConfigError(f"config file {path}: unknown extension; use .yaml, .yml or .toml")
+    except (yaml.YAMLError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"config file {path} is malformed: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def _apply_override(data: dict[str, Any], override: str) -> None:
+    if "=" not in override:
+        raise ConfigError(f"override {override!r} must look like section.field=value")
+    key, raw = override.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"override {override!r} has an empty field name")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {override!r}: cannot parse value ({exc})") from None
+    node = data
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {override!r}: {part} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Load the configuration.
+
+    Args:
+        path: YAML (.yaml/.yml) or TOML (.toml) file; None for the defaults.
+        overrides: ``section.field=value`` strings (values parsed as YAML scalars) applied after the file.
+
+    Returns:
+        The validated configuration.
+
+    Raises:
+        ConfigError: The file is missing or malformed, or a value is invalid (the message names the field).
+    """
+    data: dict[str, Any] = _read_file(Path(path)) if path is not None else {}
+    for override in overrides:
+        _apply_override(data, override)
+    return _build(Config, data, "")
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Return a config section as plain nested dicts (for saving or printing)."""
+    return dataclasses.asdict(cfg)
