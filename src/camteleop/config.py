@@ -78,7 +78,7 @@ def _coerce(value: Any, tp: Any, name: str) -> Any:
         if len(value) != len(args):
             raise ConfigError(f"{name}: expected {len(args)} values, got {len(value)}: {value!r}")
         return tuple(_coerce(v, a, f"{name}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if isinstance(value, Mapping):

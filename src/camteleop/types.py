@@ -183,7 +183,7 @@ class RGBDFrame:
         return self.depth_m is not None
 
 
-class Gesture(str, enum.Enum):
+class Gesture(enum.StrEnum):
     """Hand gestures recognised by the classifier. ``NONE`` means no hand, never a command."""
 
     OPEN_PALM = "open_palm"
@@ -201,7 +201,8 @@ class HandLandmarks:
     Attributes:
         image_xyz: 21 x 3: x, y normalised to [0, 1] by image width/height, z relative depth (MediaPipe).
         world_m: 21 x 3 metric landmarks (metres, origin near the hand's centre), or None.
-        handedness: "Right" or "Left" as MediaPipe reports it (for a non-mirrored image), or None.
+        handedness: The operator's anatomical hand, "Right" or "Left" (already corrected for MediaPipe's
+            selfie-view convention and for mirrored sources), or None if unknown.
         score: Handedness/detection score in [0, 1].
         image_size: (width, height) in pixels of the image the landmarks came from, or None.
     """
@@ -276,7 +277,7 @@ class GestureEstimate:
     @staticmethod
     def none() -> GestureEstimate:
         """The estimate for 'no hand'."""
-        return GestureEstimate(Gesture.NONE, (False,) * 5, 0, 1.0)  # type: ignore[arg-type]
+        return GestureEstimate(Gesture.NONE, (False, False, False, False, False), 0, 1.0)
 
 
 @dataclass(frozen=True)

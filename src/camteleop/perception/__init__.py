@@ -1,0 +1,1 @@
+"""Camera-side perception: calibration, trackers, depth, filtering, orientation, gestures, pipeline."""
