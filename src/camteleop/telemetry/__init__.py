@@ -1,0 +1,1 @@
+"""Telemetry: overlays, video, recording of runs and their reports."""
