@@ -167,6 +167,8 @@ class MarkerConfig(_Section):
     size_m: float = _opt(0.20, min=0.005, max=5.0, doc="marker side length, metres")
     frames: int = _opt(10, min=1, max=1000, doc="frames averaged for a calibration")
     max_reprojection_px: float = _opt(2.0, min=0.01, max=50.0, doc="per-frame outlier threshold")
+    outlier_shift_m: float = _opt(0.03, min=0.0001, max=1.0, doc="drop frames this far from the median position")
+    outlier_angle_deg: float = _opt(5.0, min=0.01, max=90.0, doc="drop frames rotated this far from the consensus")
     moved_threshold_m: float = _opt(0.02, min=0.0001, max=1.0, doc="re-check: warn above this shift")
     moved_threshold_deg: float = _opt(2.0, min=0.01, max=90.0, doc="re-check: warn above this rotation")
     calibration_file: str | None = _opt(None, doc="load camera_T_marker from this file instead")
@@ -185,13 +187,23 @@ class TrackingConfig(_Section):
     depth_window_px: int = _opt(5, min=1, max=51, doc="odd side of the depth median window")
     depth_min_m: float = _opt(0.2, min=0.0, max=20.0)
     depth_max_m: float = _opt(6.0, min=0.1, max=50.0)
+    wrist_surface_offset_m: float = _opt(0.025, min=0.0, max=0.1,
+                                         doc="skin-to-joint depth added to the wrist reading (half a wrist)")
     jump_max_m: float = _opt(0.25, min=0.001, max=10.0, doc="reject updates jumping further than this")
     marker_range_max_m: float = _opt(3.0, min=0.01, max=50.0, doc="reject points further from the marker")
-    ema_alpha: float = _opt(0.5, min=0.0, max=1.0, doc="weight of the new sample (1 = no smoothing)")
+    ema_alpha: float = _opt(0.5, min=0.01, max=1.0, doc="weight of the new sample (1 = no smoothing)")
     lost_after_frames: int = _opt(5, min=1, max=1000, doc="rejected/missing frames until the track is lost")
     roll_min_sin: float = _opt(0.35, min=0.0, max=1.0,
                                doc="palm normal's sideways share below which the roll is ill-conditioned")
     concurrent: bool = _opt(True, doc="run pose and hands in two threads")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.depth_window_px % 2 == 0:
+            raise ConfigError(f"depth_window_px: {self.depth_window_px} must be odd (the window is centred on the "
+                              "wrist pixel); use e.g. 3, 5 or 7")
+        if self.depth_min_m >= self.depth_max_m:
+            raise ConfigError(f"depth_min_m: {self.depth_min_m} must be below depth_max_m ({self.depth_max_m})")
 
 
 @dataclass(frozen=True)
@@ -203,6 +215,18 @@ class GestureConfig(_Section):
 
 
 @dataclass(frozen=True)
+class SimConfig(_Section):
+    """The simulated robot (MuJoCo)."""
+
+    scene: str = _opt("tabletop", doc="scene name from camteleop.robots.scenes (tabletop, cluttered, empty)")
+    timestep_s: float = _opt(0.002, min=0.0005, max=0.005, doc="physics step, seconds")
+    camera_width: int = _opt(640, min=16, max=4096, doc="rendered image width (hand and scene cameras)")
+    camera_height: int = _opt(480, min=16, max=4096, doc="rendered image height (4:3 matches the hand camera)")
+    initial_pose: str = _opt("stow", choices=("stow", "ready"), doc="arm pose after connect/reset")
+    viewer: bool = _opt(False, doc="open the passive MuJoCo viewer (needs a display)")
+
+
+@dataclass(frozen=True)
 class Config(_Section):
     """The root of the configuration tree."""
 
@@ -210,6 +234,7 @@ class Config(_Section):
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     gestures: GestureConfig = field(default_factory=GestureConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 

@@ -29,6 +29,18 @@ def _frozen_array(value: Any, dtype: Any, name: str) -> NDArray[Any]:
     return arr
 
 
+def check_rgb_image(color_rgb: Any, name: str = "color_rgb") -> NDArray[np.uint8]:
+    """Return the image as a C-contiguous H x W x 3 uint8 array, or raise InvalidInputError."""
+    if not isinstance(color_rgb, np.ndarray):
+        raise InvalidInputError(f"{name} must be a numpy array (H x W x 3 uint8 RGB), got {type(color_rgb).__name__}")
+    if color_rgb.ndim != 3 or color_rgb.shape[2] != 3 or color_rgb.dtype != np.uint8:
+        raise InvalidInputError(f"{name} must be H x W x 3 uint8 RGB, got shape {color_rgb.shape} "
+                                f"dtype {color_rgb.dtype}; convert BGR/gray/float images first")
+    if color_rgb.shape[0] == 0 or color_rgb.shape[1] == 0:
+        raise InvalidInputError(f"{name} is empty (shape {color_rgb.shape})")
+    return np.ascontiguousarray(color_rgb)
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole camera model of the color image (depth is aligned to it).
@@ -359,4 +371,5 @@ __all__ = [
     "Pose",
     "RGBDFrame",
     "WristMeasurement",
+    "check_rgb_image",
 ]

@@ -117,6 +117,7 @@ class PerceptionPipeline:
         t0 = time.perf_counter()
         filtered = self.wrist_filter.update(p_marker, frame.t_s) if self._marker_T_camera is not None else None
         p_wrist_marker = None if filtered is None else filtered.p_filtered
+        p_wrist_camera: np.ndarray | None
         if p_wrist_marker is not None and self._camera_T_marker is not None:
             p_wrist_camera = self._camera_T_marker.apply(p_wrist_marker)
         else:

@@ -1,5 +1,7 @@
-"""Wiring for a perception run: pick the source, calibrate (or load the calibration), build the pipeline,
-and iterate observations with camera timeouts turned into 'no observation'.
+"""Wiring for a perception run.
+
+Pick the source, calibrate (or load the calibration), build the pipeline, and iterate observations with
+camera timeouts turned into 'no observation'.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
-from camteleop.cameras import FrameSource, open_source
+from camteleop.cameras import FrameSource
 from camteleop.cameras.base import EndOfStream
 from camteleop.config import CameraConfig, Config
 from camteleop.errors import CameraTimeoutError

@@ -66,7 +66,7 @@ class SceneRenderer:
         # Back wall: a warm gradient with a fixed texture so the image is not trivially flat.
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         tex = cv2.GaussianBlur(np.random.default_rng(1234).uniform(0, 40, (h, w)).astype(np.float32), (0, 0), 3)
-        base = np.stack([150 + 0.05 * xx + tex, 140 + 0.04 * yy + tex, 120 + tex], axis=-1)
+        base = np.stack([105 + 0.04 * yy + tex, 125 + 0.03 * xx + tex, 150 + tex], axis=-1)  # cool grey-blue
         color = np.clip(base, 0, 255).astype(np.uint8)
         depth = np.full((h, w), config.wall_depth_m, np.float32)
         # Marker board: a plane through the marker pose; depth by ray-plane intersection inside the board.
@@ -74,7 +74,7 @@ class SceneRenderer:
         corners_marker = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]], float) * board_half_m
         corners_px = k.project(config.camera_T_marker.apply(corners_marker)).astype(np.int32)
         board_mask = np.zeros((h, w), np.uint8)
-        cv2.fillConvexPoly(board_mask, corners_px, 1)
+        cv2.fillConvexPoly(board_mask, corners_px, (1,))
         normal = config.camera_T_marker.rotation[:, 2]
         origin = config.camera_T_marker.translation
         rays = np.stack([(xx - k.cx) / k.fx, (yy - k.cy) / k.fy, np.ones_like(xx)], axis=-1)
@@ -127,7 +127,7 @@ class SceneRenderer:
             if x0 >= x1 or y0 >= y1:
                 continue
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.line(mask, (ua[0] - x0, ua[1] - y0), (ub[0] - x0, ub[1] - y0), 1, thickness)
+            cv2.line(mask, (ua[0] - x0, ua[1] - y0), (ub[0] - x0, ub[1] - y0), (1,), thickness)
             roi_depth = depth[y0:y1, x0:x1]
             hit = (mask > 0) & (roi_depth > z)
             roi_depth[hit] = z

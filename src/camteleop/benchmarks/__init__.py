@@ -1,0 +1,1 @@
+"""Benchmarks behind `camteleop bench ...`: each returns plain-JSON figures."""
