@@ -358,8 +358,71 @@ class OperatorObservation:
     stage_ms: Mapping[str, float] = field(default_factory=dict)
 
 
+class ControlMode(enum.StrEnum):
+    """The shared controller's mode."""
+
+    SELECT = "select"  # waiting for the operator to choose a mode (one finger: manual, two: semi-autonomous)
+    MANUAL = "manual"  # the hand follows the wrist; fist closes, open palm opens the gripper
+    SEMI = "semi"  # the hand follows the wrist; a fist over an object starts the autonomous grasp
+    AUTO = "auto"  # the grasp routine has control (the operator can abort)
+
+
+class CommandSource(enum.StrEnum):
+    """Who produced an arm command."""
+
+    MANUAL = "manual"
+    ASSIST = "assist"  # manual target pulled towards an object by the potential field
+    AUTO = "auto"  # the autonomous grasp routine
+    HOLD = "hold"  # nothing to do: hold the arm and keep the gripper
+
+
+@dataclass(frozen=True)
+class ArmCommand:
+    """What the controller wants; the safety layer turns it into a :class:`~camteleop.robots.base.SafeCommand`.
+
+    Attributes:
+        t_s: Time of the observation it was computed from, seconds (the safety layer's staleness check).
+        body_T_hand_target: Target of the Spot ``hand`` frame in the ``body`` frame; None = hold the arm.
+        gripper_open_fraction: Target jaw opening in [0, 1] (0 closed, 1 open); None = keep the gripper as is.
+        source: Who produced it.
+        mode: The controller's mode when it was produced.
+        track_orientation: "position" (orientation free), "position_roll" (roll about the hand's x axis
+            from the target, as the paper), or "full" (the whole target orientation).
+        planned: Ask for a planned, collision-free joint-space move (large displacements: grasp routine,
+            re-engagement) instead of a differential-IK step.
+        reason: Free text for the log and the report.
+    """
+
+    t_s: float
+    body_T_hand_target: Pose | None
+    gripper_open_fraction: float | None
+    source: CommandSource
+    mode: ControlMode
+    track_orientation: str = "position_roll"
+    planned: bool = False
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.t_s):
+            raise InvalidInputError(f"ArmCommand.t_s must be finite, got {self.t_s}")
+        f = self.gripper_open_fraction
+        if f is not None and not (np.isfinite(f) and 0.0 <= f <= 1.0):
+            raise InvalidInputError(f"ArmCommand.gripper_open_fraction must be in [0, 1] or None, got {f}")
+        if self.track_orientation not in ("position", "position_roll", "full"):
+            raise InvalidInputError(f"ArmCommand.track_orientation must be 'position', 'position_roll' or 'full', "
+                                    f"got {self.track_orientation!r}")
+
+    @staticmethod
+    def hold(t_s: float, mode: ControlMode, reason: str) -> ArmCommand:
+        """Hold the arm and keep the gripper."""
+        return ArmCommand(t_s, None, None, CommandSource.HOLD, mode, reason=reason)
+
+
 __all__ = [
     "DIGIT_NAMES",
+    "ArmCommand",
+    "CommandSource",
+    "ControlMode",
     "NUM_HAND_LANDMARKS",
     "Gesture",
     "GestureEstimate",
