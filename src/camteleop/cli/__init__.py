@@ -23,7 +23,8 @@ COMMANDS = ("calibrate", "classify_hand", "track", "record", "bench", "demo")
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the top-level parser with every command registered."""
-    parser = argparse.ArgumentParser(prog="camteleop", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="camteleop", description="Teleoperate a robot arm by moving your hand in front of an RGB-D camera.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
