@@ -193,7 +193,7 @@ def test_real_mediapipe_pipeline_on_real_photos(hand_photos: Path) -> None:
 
 def test_pipeline_for_picks_the_trackers() -> None:
     cfg = load_config()
-    with SyntheticSource(CameraConfig(source="synthetic", realtime=False)) as source:
-        with pipeline_for(cfg, source, None) as pipeline:
-            assert isinstance(pipeline.body, ScriptedBodyTracker)
-            assert isinstance(pipeline.hands, ScriptedHandTracker)
+    with SyntheticSource(CameraConfig(source="synthetic", realtime=False)) as source, \
+            pipeline_for(cfg, source, None) as pipeline:
+        assert isinstance(pipeline.body, ScriptedBodyTracker)
+        assert isinstance(pipeline.hands, ScriptedHandTracker)

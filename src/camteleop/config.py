@@ -142,7 +142,8 @@ class CameraConfig(_Section):
 
     source: str = _opt("synthetic", choices=("synthetic", "recorded", "realsense", "webcam"),
                        doc="frame source kind")
-    path: str | None = _opt(None, doc="recording folder/video/.bag for 'recorded' or 'realsense' playback")
+    path: str | None = _opt(None, doc="recording folder/video for 'recorded', .db3/.bag file for 'realsense' "
+                                      "playback, video device/file/URL for 'webcam' (instead of device)")
     intrinsics_file: str | None = _opt(None, doc="intrinsics JSON for recorded/webcam sources")
     width: int = _opt(640, min=16, max=4096)
     height: int = _opt(480, min=16, max=4096)

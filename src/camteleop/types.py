@@ -420,10 +420,10 @@ class ArmCommand:
 
 __all__ = [
     "DIGIT_NAMES",
+    "NUM_HAND_LANDMARKS",
     "ArmCommand",
     "CommandSource",
     "ControlMode",
-    "NUM_HAND_LANDMARKS",
     "Gesture",
     "GestureEstimate",
     "HandLandmarks",

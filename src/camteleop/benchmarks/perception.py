@@ -49,8 +49,8 @@ def photo_sequence(image_rgb: np.ndarray, n_frames: int, width: int = 640, heigh
     frames = []
     for i in range(n_frames):
         canvas = np.full((height, width, 3), 90, np.uint8)
-        dx = int(round(8 * np.sin(i / 9.0))) + (width - small.shape[1]) // 2
-        dy = int(round(5 * np.cos(i / 13.0))) + (height - small.shape[0]) // 2
+        dx = round(8 * np.sin(i / 9.0)) + (width - small.shape[1]) // 2
+        dy = round(5 * np.cos(i / 13.0)) + (height - small.shape[0]) // 2
         x0, y0 = max(dx, 0), max(dy, 0)
         x1, y1 = min(dx + small.shape[1], width), min(dy + small.shape[0], height)
         canvas[y0:y1, x0:x1] = small[y0 - dy:y1 - dy, x0 - dx:x1 - dx]

@@ -9,7 +9,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 from collections.abc import Callable
@@ -20,6 +19,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from camteleop.cameras import open_source
+from camteleop.cli._common import add_config_args
 from camteleop.config import CameraConfig, load_config
 from camteleop.errors import CamTeleopError, InvalidInputError
 from camteleop.perception.calibration import ArucoCalibrator, Calibration
@@ -40,9 +41,7 @@ def register(sub: Any) -> None:
     p.add_argument("--marker-id", type=int, metavar="N", help="id of the calibration marker (default 0)")
     p.add_argument("--out", metavar="FILE", help="write the calibration YAML here")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
-    p.add_argument("--config", metavar="FILE", help="configuration file (.yaml/.toml)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override a configuration value (repeatable)")
+    add_config_args(p)
     p.set_defaults(func=run)
 
 
@@ -57,14 +56,7 @@ def _read_rgb(path: str) -> NDArray[np.uint8]:
 
 def _calibrate_live(calibrator_for: Callable[[Intrinsics], ArucoCalibrator], camera_cfg: CameraConfig,
                     n_frames: int) -> Calibration:
-    from camteleop.cameras import open_source  # the cameras package is optional at import time
-
-    with contextlib.ExitStack() as stack:
-        source = open_source(camera_cfg)
-        if hasattr(source, "__enter__"):
-            source = stack.enter_context(source)
-        elif callable(getattr(source, "close", None)):
-            stack.callback(source.close)
+    with open_source(camera_cfg) as source:
         first = source.read()  # gives the intrinsics and lets auto-exposure settle
         calibrator = calibrator_for(first.intrinsics)
         return calibrator.calibrate_from_source(source, n_frames)
@@ -72,14 +64,15 @@ def _calibrate_live(calibrator_for: Callable[[Intrinsics], ArucoCalibrator], cam
 
 def run(args: argparse.Namespace) -> int:
     """Run the calibration and print the result."""
-    overrides = list(args.set)
+    overrides = list(args.overrides)
     if args.marker_size is not None:
         overrides.append(f"marker.size_m={args.marker_size!r}")
     if args.dictionary is not None:
         overrides.append(f"marker.dictionary={args.dictionary}")
     if args.marker_id is not None:
         overrides.append(f"marker.marker_id={args.marker_id}")
-    if args.marker_size is None and args.config is None and not any(s.startswith("marker.size_m=") for s in args.set):
+    if args.marker_size is None and args.config is None and not any(
+            s.startswith("marker.size_m=") for s in args.overrides):
         raise CamTeleopError("--marker-size is required: the printed marker's black square side in metres "
                              "(or set marker.size_m in --config)")
     cfg = load_config(args.config, overrides)

@@ -1,5 +1,6 @@
-"""``camteleop demo``: the virtual operator in front of a simulated RGB-D camera, through the whole perception
-pipeline, scored against the ground truth.
+"""``camteleop demo``: the virtual operator through the whole perception pipeline, scored against the truth.
+
+The operator is scripted and seen by a simulated RGB-D camera.
 
 Until the simulated robot lands this is the perception half of the demo: it calibrates on the rendered
 ArUco marker, tracks the scripted wrist and hand, and writes ``report.json``, ``observations.jsonl``,
