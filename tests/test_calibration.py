@@ -425,3 +425,22 @@ def test_calibrate_from_source_uses_the_frames_before_the_end_of_a_recording() -
     assert calibration.frames_used == 2 and source.reads == 3
     with pytest.raises(CalibrationError, match="the recording ended"):
         calibrator.calibrate_from_source(FakeSource([], {0: EndOfStream("empty")}), n_frames=3)
+
+
+def test_cli_check_detects_a_moved_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    truth = marker_pose((0.0, 0.05, 1.0), tilt_x_deg=35)
+    images, k_path = _write_scene(tmp_path, truth, 2, marker_id=4, size_m=0.2)
+    calib = tmp_path / "calib.yaml"
+    assert main(["calibrate", "--image", images[0], "--intrinsics", k_path, "--marker-size", "0.2",
+                 "--marker-id", "4", "--out", str(calib), "--json"]) == 0
+    capsys.readouterr()
+    # The same view: unchanged (the marker settings come from the calibration file).
+    assert main(["calibrate", "--check", str(calib), "--image", images[1], "--intrinsics", k_path, "--json"]) == 0
+    same = json.loads(capsys.readouterr().out)
+    assert not same["moved"] and same["shift_m"] < 0.005
+    moved_dir = tmp_path / "moved"
+    moved_dir.mkdir()
+    moved, _ = _write_scene(moved_dir, marker_pose((0.05, 0.05, 1.0), tilt_x_deg=35), 1, marker_id=4, size_m=0.2)
+    assert main(["calibrate", "--check", str(calib), "--image", moved[0], "--intrinsics", k_path, "--json"]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["moved"] and result["shift_m"] == pytest.approx(0.05, abs=0.005)

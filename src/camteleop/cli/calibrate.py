@@ -40,6 +40,9 @@ def register(sub: Any) -> None:
     p.add_argument("--dictionary", help="ArUco dictionary (default DICT_4X4_50)")
     p.add_argument("--marker-id", type=int, metavar="N", help="id of the calibration marker (default 0)")
     p.add_argument("--out", metavar="FILE", help="write the calibration YAML here")
+    p.add_argument("--check", metavar="CALIB.yaml",
+                   help="re-check this calibration against the image/live frame instead of calibrating; "
+                        "exit code 1 when the camera or marker moved")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     add_config_args(p)
     p.set_defaults(func=run)
@@ -71,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"marker.dictionary={args.dictionary}")
     if args.marker_id is not None:
         overrides.append(f"marker.marker_id={args.marker_id}")
+    if args.check:
+        return _check(args, overrides)
     if args.marker_size is None and args.config is None and not any(
             s.startswith("marker.size_m=") for s in args.overrides):
         raise CamTeleopError("--marker-size is required: the printed marker's black square side in metres "
@@ -98,6 +103,28 @@ def run(args: argparse.Namespace) -> int:
     else:
         _print_summary(calibration, args.out)
     return 0
+
+
+def _check(args: argparse.Namespace, overrides: list[str]) -> int:
+    """Re-check a saved calibration: the marker settings come from the file."""
+    saved = Calibration.load(args.check)
+    marker = [f"marker.marker_id={saved.marker_id}", f"marker.dictionary={saved.dictionary}",
+              f"marker.size_m={saved.size_m!r}"]
+    cfg = load_config(args.config, [*overrides, *marker])
+    if args.live:
+        with open_source(cfg.camera) as source:
+            frame = source.read()
+            image, intrinsics = frame.color, frame.intrinsics
+    else:
+        if not args.intrinsics:
+            raise CamTeleopError("--intrinsics K.json is required with --image")
+        image, intrinsics = _read_rgb(args.image[0]), Intrinsics.load(args.intrinsics)
+    check = ArucoCalibrator(cfg.marker, intrinsics).recheck(saved, image)
+    result = {"shift_m": round(check.shift_m, 5), "angle_deg": round(check.angle_deg, 3), "moved": check.moved}
+    print(json.dumps(result) if args.json else
+          f"{'MOVED: re-calibrate' if check.moved else 'unchanged'}: shift {check.shift_m:.3f} m, "
+          f"rotation {check.angle_deg:.2f} deg")
+    return 1 if check.moved else 0
 
 
 def _print_summary(c: Calibration, out: str | None) -> None:
