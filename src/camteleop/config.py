@@ -183,6 +183,8 @@ class TrackingConfig(_Section):
     side: str = _opt("right", choices=("right", "left"), doc="which of the operator's arms drives the robot")
     mirrored: bool = _opt(False, doc="the image is mirrored (selfie view): swap handedness")
     run_hands: bool = _opt(True, doc="run MediaPipe Hands for gestures and roll")
+    max_hands: int = _opt(1, choices=(1, 2), doc="hands MediaPipe tracks in video; 2 picks the right one among "
+                          "two but costs twice as much")
     visibility_min: float = _opt(0.5, min=0.0, max=1.0)
     hand_score_min: float = _opt(0.5, min=0.0, max=1.0)
     depth_window_px: int = _opt(5, min=1, max=51, doc="odd side of the depth median window")
@@ -228,6 +230,40 @@ class SimConfig(_Section):
 
 
 @dataclass(frozen=True)
+class DetectionConfig(_Section):
+    """Object detection and grasp-target selection (semi-autonomous mode)."""
+
+    detector: str = _opt("segmentation", choices=("segmentation", "yolo"),
+                         doc="segmentation: simulator labels; yolo: a YOLO11 ONNX export")
+    model_path: str | None = _opt(None, doc="YOLO ONNX file (yolo export model=yolo11n.pt format=onnx)")
+    input_size: int = _opt(640, min=32, max=4096, doc="YOLO input side (the export's imgsz, multiple of 32)")
+    conf_threshold: float = _opt(0.25, min=0.0, max=1.0, doc="YOLO: keep detections at least this confident")
+    iou_threshold: float = _opt(0.45, min=0.0, max=1.0, doc="YOLO: per-class NMS overlap threshold")
+    allowed_classes: tuple[str, ...] = _opt(("bottle", "cup", "cell phone", "chips_can", "block"),
+                                            doc="classes that may be grasped (COCO and simulation labels)")
+    min_confidence: float = _opt(0.4, min=0.0, max=1.0, doc="selection: drop less confident detections")
+    distance_scale_m: float = _opt(0.5, min=0.01, max=100.0,
+                                   doc="selection score = confidence * exp(-distance / distance_scale_m)")
+    max_distance_m: float = _opt(2.0, min=0.01, max=20.0, doc="selection: drop objects further from the gripper")
+    min_depth_m: float = _opt(0.05, min=0.0, max=20.0, doc="smallest valid depth reading")
+    max_depth_m: float = _opt(6.0, min=0.1, max=50.0, doc="largest valid depth reading")
+    box_keep_fraction: float = _opt(0.5, min=0.01, max=1.0, doc="central share of a mask-less box sampled for depth")
+    min_depth_pixels: int = _opt(10, min=1, max=100000, doc="fewest valid depth pixels for an object position")
+    min_pixels: int = _opt(50, min=1, max=10000000, doc="segmentation: fewest visible pixels to detect an object")
+    confidence_base: float = _opt(0.9, min=0.0, max=1.0, doc="segmentation: mean confidence of true detections")
+    confidence_noise: float = _opt(0.05, min=0.0, max=1.0, doc="segmentation: confidence noise std")
+    miss_probability: float = _opt(0.0, min=0.0, max=1.0, doc="segmentation: chance to miss an object per frame")
+    false_positive_probability: float = _opt(0.0, min=0.0, max=1.0,
+                                             doc="segmentation: chance of one false detection per frame")
+    seed: int | None = _opt(0, doc="segmentation: random seed (None: nondeterministic)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.min_depth_m >= self.max_depth_m:
+            raise ConfigError(f"min_depth_m: {self.min_depth_m} must be below max_depth_m ({self.max_depth_m})")
+
+
+@dataclass(frozen=True)
 class Config(_Section):
     """The root of the configuration tree."""
 
@@ -236,6 +272,7 @@ class Config(_Section):
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     gestures: GestureConfig = field(default_factory=GestureConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
     log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 

@@ -74,7 +74,8 @@ class PerceptionPipeline:
         body = MediaPipePoseTracker.from_config(t) if t.wrist_source == "pose" else None
         hands = None
         if t.run_hands or t.wrist_source == "hand":
-            hands = MediaPipeHandTracker(handedness=t.side, min_score=t.hand_score_min, mirrored=t.mirrored)
+            hands = MediaPipeHandTracker(handedness=t.side, min_score=t.hand_score_min, mirrored=t.mirrored,
+                                         max_hands=t.max_hands)
         return cls(cfg, camera_T_marker, body, hands)
 
     @property
