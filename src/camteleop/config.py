@@ -264,6 +264,43 @@ class DetectionConfig(_Section):
 
 
 @dataclass(frozen=True)
+class ControlConfig(_Section):
+    """Operator-to-robot mapping, the shared-control state machine and the manual assist (camteleop.control)."""
+
+    mapping: str = _opt("absolute", choices=("absolute", "clutch"),
+                        doc="absolute: the paper's fixed map; clutch: relative to where hand and wrist engage")
+    axis_map: tuple[str, str, str] = _opt(("z", "x", "y"),
+                                          doc="signed marker axis driving body x, y, z (board facing the camera; "
+                                              "marker flat on a table: [y, -x, z])")
+    scale: float = _opt(984.0 / 650.0, min=0.01, max=10.0, doc="robot metres per operator metre")
+    offset_m: tuple[float, float, float] = _opt((0.292, 0.0, 0.188),
+                                                doc="absolute: body position of the marker origin (Spot shoulder)")
+    nominal_rpy_deg: tuple[float, float, float] = _opt((0.0, 0.0, 0.0),
+                                                       doc="nominal gripper roll, pitch (+ = down), yaw in body")
+    roll_gain: float = _opt(1.0, min=0.0, max=3.0, doc="operator roll multiplier (0 ignores the roll)")
+    roll_limit_deg: float = _opt(180.0, min=0.0, max=180.0, doc="commanded roll clipped to +-this")
+    select_hold_s: float = _opt(0.5, min=0.0, max=10.0, doc="hold ONE (manual) / TWO (semi) this long to switch")
+    abort_hold_s: float = _opt(0.5, min=0.0, max=10.0, doc="hold OPEN_PALM this long to abort the grasp routine")
+    abort_wait_s: float = _opt(2.0, min=0.0, max=60.0, doc="routine ignoring an abort this long: take control")
+    auto_timeout_s: float = _opt(30.0, min=0.1, max=600.0, doc="grasp routine not done after this: failed")
+    replan_distance_m: float = _opt(0.15, min=0.0, max=5.0, doc="(re)engage further than this: planned move")
+    replan_angle_deg: float = _opt(45.0, min=0.0, max=180.0, doc="(re)engage rotated more than this: planned")
+    assist_enabled: bool = _opt(False, doc="manual mode: pull the target towards the nearest graspable object")
+    assist_radius_m: float = _opt(0.40, min=0.0, max=5.0, doc="assist: pull only within this distance")
+    assist_gain: float = _opt(0.2, min=0.0, max=1.0, doc="assist: attraction gain")
+    assist_taper_m: float = _opt(0.10, min=0.0, max=5.0, doc="assist: fade-in band inside the radius (0: hard)")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from camteleop.control.mapping import axis_matrix  # lazy: control imports this module
+
+        axis_matrix(self.axis_map, "axis_map")
+        if self.assist_taper_m > self.assist_radius_m:
+            raise ConfigError(f"assist_taper_m: {self.assist_taper_m} must not exceed assist_radius_m "
+                              f"({self.assist_radius_m})")
+
+
+@dataclass(frozen=True)
 class Config(_Section):
     """The root of the configuration tree."""
 
@@ -273,6 +310,7 @@ class Config(_Section):
     gestures: GestureConfig = field(default_factory=GestureConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
     log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
