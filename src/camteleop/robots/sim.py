@@ -8,12 +8,10 @@ for test and scene setup only: it ignores collisions (the safety layer owns coll
 
 from __future__ import annotations
 
-import ctypes.util
 import dataclasses
 import importlib
 import logging
 import os
-import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,8 +19,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from camteleop.config import SimConfig
-from camteleop.errors import DependencyError, InvalidInputError
+from camteleop.errors import InvalidInputError
 from camteleop.geometry import Pose, rotvec_from_rotation
+from camteleop.mjrender import OffscreenRenderer, import_mujoco
 from camteleop.robots.base import (
     ARM_JOINT_NAMES,
     ARM_LOWER_RAD,
@@ -48,54 +47,6 @@ FAULTS = ("unresponsive", "estop")
 #: Unstowed arm, elbow up: hand level at about (0.75, 0, 0.30) m in the body frame.
 READY_Q_RAD: tuple[float, ...] = (0.0, -1.83, 2.57, 0.0, -0.74, 0.0)
 _INITIAL_POSES = {"stow": STOW_Q_RAD, "ready": READY_Q_RAD}
-_SYSTEM_PACKAGES = "libegl1 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)"
-
-
-def _import_mujoco() -> Any:
-    """Import MuJoCo, choosing a headless GL backend first if MUJOCO_GL is unset."""
-    if "mujoco" not in sys.modules and not os.environ.get("MUJOCO_GL"):
-        for backend, lib in (("egl", "EGL"), ("osmesa", "OSMesa")):
-            if ctypes.util.find_library(lib):
-                os.environ["MUJOCO_GL"] = backend
-                os.environ.setdefault("PYOPENGL_PLATFORM", backend)
-                break
-    try:
-        import mujoco
-    except ImportError as exc:
-        raise DependencyError(f"mujoco is not available ({exc}); install it with: pip install 'camteleop[sim]'") \
-            from exc
-    return mujoco
-
-
-def _use_osmesa(mujoco: Any) -> None:
-    """Switch MuJoCo's offscreen GL context to OSMesa after EGL failed (PyOpenGL is re-imported)."""
-    for name in [n for n in sys.modules if n == "OpenGL" or n.startswith("OpenGL.")]:
-        del sys.modules[name]
-    os.environ["PYOPENGL_PLATFORM"] = "osmesa"
-    os.environ["MUJOCO_GL"] = "osmesa"
-    osmesa = importlib.import_module("mujoco.osmesa")
-    gl_context: Any = importlib.import_module("mujoco.rendering.classic.gl_context")
-    gl_context.GLContext = osmesa.GLContext
-
-
-def _make_renderer(mujoco: Any, model: Any, height: int, width: int) -> Any:
-    try:
-        return mujoco.Renderer(model, height, width)
-    except Exception as first:  # GL back ends raise many types (RuntimeError, ImportError, GLError)
-        backend = os.environ.get("MUJOCO_GL", "").lower()
-        if backend != "egl":
-            raise DependencyError(f"offscreen rendering failed (MUJOCO_GL={backend or 'unset'}): {first}. "
-                                  f"Install the system packages {_SYSTEM_PACKAGES}, and set MUJOCO_GL=egl "
-                                  "or MUJOCO_GL=osmesa") from first
-        log.warning("EGL rendering failed (%s); falling back to OSMesa", first)
-        try:
-            _use_osmesa(mujoco)
-            return mujoco.Renderer(model, height, width)
-        except Exception as second:
-            raise DependencyError(f"offscreen rendering failed with EGL ({first}) and with OSMesa ({second}). "
-                                  f"Install the system packages {_SYSTEM_PACKAGES}") from second
-
-
 @dataclass(frozen=True)
 class ContactInfo:
     """One active contact.
@@ -154,7 +105,7 @@ def solve_ik(model: Any, body_T_hand_target: Pose, q_init: ArrayLike, *, data: A
         tol_rad: Orientation tolerance, radians.
         max_step_rad: Largest joint change per iteration.
     """
-    mujoco = _import_mujoco()
+    mujoco = import_mujoco()
     if data is None:
         data = mujoco.MjData(model)
     qadr = np.array([model.jnt_qposadr[model.joint(n).id] for n in ARM_JOINT_NAMES])
@@ -203,7 +154,7 @@ class SimRobot(RobotBackend):
         self._scene = get_scene(chosen) if isinstance(chosen, str) else chosen
         self._model: Any = None
         self._data: Any = None
-        self._renderer: Any = None
+        self._renderer: OffscreenRenderer | None = None
         self._viewer: Any = None
         self._fault: str | None = None
         self._seq = 0
@@ -215,7 +166,7 @@ class SimRobot(RobotBackend):
         """Build the model and reset to the configured initial pose. Idempotent."""
         if self._model is not None:
             return
-        mujoco = _import_mujoco()
+        mujoco = import_mujoco()
         cfg = self._config
         model = build_model(self._scene, camera_width=cfg.camera_width, camera_height=cfg.camera_height,
                             timestep_s=cfg.timestep_s)
@@ -529,28 +480,10 @@ class SimRobot(RobotBackend):
         Raises:
             DependencyError: No offscreen OpenGL (the message names the system packages).
         """
-        import mujoco
-
         self._camera_id(camera)
         if self._renderer is None:
-            self._renderer = _make_renderer(mujoco, self._model, self._config.camera_height,
-                                            self._config.camera_width)
-            flags = self._renderer.scene.flags
-            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        r = self._renderer
-        r.update_scene(self._data, camera=camera)
-        rgb = r.render()
-        if not depth:
-            return rgb, None
-        r.enable_depth_rendering()
-        try:
-            depth_m = r.render().astype(np.float32, copy=False)
-        finally:
-            r.disable_depth_rendering()
-        far_m = self._model.vis.map.zfar * self._model.stat.extent
-        depth_m[depth_m >= 0.999 * far_m] = np.nan
-        return rgb, depth_m
+            self._renderer = OffscreenRenderer(self._model, self._config.camera_height, self._config.camera_width)
+        return self._renderer.render(self._data, camera, depth)
 
     def rgbd_frame(self, camera: str = "hand") -> RGBDFrame:
         """Render a camera as an :class:`RGBDFrame` (color, depth in metres, intrinsics, sim time)."""
