@@ -67,10 +67,11 @@ class HandTracker(abc.ABC):
 class MediaPipeHandTracker(HandTracker):
     """MediaPipe Hands (``mediapipe.solutions.hands``), one ``process()`` call per frame.
 
-    In static-image mode the model looks for up to two hands. With ``handedness="right"`` or ``"left"`` only the requested side
-    is kept (hands whose handedness score is below ``min_score`` are dropped: their side is not
-    trustworthy). Whenever several hands qualify, the one whose wrist is highest in the image is returned: the operator
-    raises the hand that gestures while the other one rests (true in every two-hand photo of the test data).
+    In static-image mode the model looks for up to two hands (``max_hands``). With ``handedness="right"`` or
+    ``"left"`` only the requested side is kept (hands whose handedness score is below ``min_score`` are
+    dropped: their side is not trustworthy). Whenever several hands qualify, the one whose wrist is highest in
+    the image is returned: the operator raises the hand that gestures while the other one rests (true in
+    every two-hand photo of the test data).
 
     Args:
         static_image_mode: True for unrelated photos (detect every time), False for video (track).
