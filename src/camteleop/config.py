@@ -301,6 +301,59 @@ class ControlConfig(_Section):
 
 
 @dataclass(frozen=True)
+class GraspConfig(_Section):
+    """The semi-autonomous grasp routine (camteleop.autonomy.grasp)."""
+
+    approach_height_m: float = _opt(0.15, min=0.02, max=0.5, doc="pre-grasp height above the grasp pose")
+    lift_m: float = _opt(0.15, min=0.0, max=0.5, doc="lift after a successful grasp")
+    jaw_clearance_m: float = _opt(0.008, min=0.0, max=0.05, doc="gap between the fixed jaw and the object")
+    approach_tolerance_m: float = _opt(0.02, min=0.001, max=0.2, doc="pre-grasp/lift reached within this")
+    position_tolerance_m: float = _opt(0.008, min=0.001, max=0.1, doc="grasp pose reached within this")
+    angle_tolerance_deg: float = _opt(6.0, min=0.1, max=45.0, doc="orientation reached within this")
+    close_s: float = _opt(0.8, min=0.05, max=10.0, doc="time given to the jaw to close")
+    closed_fraction_max: float = _opt(0.02, min=0.0, max=0.5, doc="jaw below this open fraction: closed on air")
+    approach_timeout_s: float = _opt(10.0, min=0.1, max=120.0, doc="planned approach must finish within this")
+    move_timeout_s: float = _opt(5.0, min=0.1, max=60.0, doc="descend/lift must finish within this")
+    over_object_radius_m: float = _opt(0.10, min=0.01, max=1.0,
+                                       doc="an object counts as under the hand within this horizontal distance")
+
+
+@dataclass(frozen=True)
+class SpotConfig(_Section):
+    """The real Spot over bosdyn-client (camteleop.robots.spot); credentials come from the environment or a prompt."""
+
+    hostname: str | None = _opt(None, doc="robot address (e.g. 192.168.80.3); required for --robot spot")
+    port: int = _opt(443, min=1, max=65535, doc="secure gRPC port (a simulated Spot prints its own)")
+    ca_cert: str | None = _opt(None, doc="CA certificate file for the robot (None: Boston Dynamics' bundled CA)")
+    frame: str = _opt("body", choices=("body", "flat_body", "odom"), doc="frame the arm pose commands are sent in")
+    trajectory_duration_s: float = _opt(0.25, min=0.02, max=5.0, doc="duration of each streamed arm trajectory")
+    command_rate_hz: float = _opt(20.0, min=0.5, max=500.0, doc="most arm commands sent per second (latest wins)")
+    state_rate_hz: float = _opt(50.0, min=1.0, max=500.0, doc="robot state polls per second")
+    use_joint_commands: bool = _opt(False, doc="send the safety layer's verified joints (arm_joint_command) "
+                                               "instead of the hand pose")
+    take_lease: bool = _opt(False, doc="take the lease from another client (never done unless set)")
+    power_off_on_exit: bool = _opt(False, doc="power the motors off (safely) on disconnect")
+    stand: bool = _opt(True, doc="stand up after power-on")
+    stow_on_exit: bool = _opt(True, doc="stow the arm on disconnect")
+    rpc_timeout_s: float = _opt(1.0, min=0.01, max=60.0, doc="timeout of each RPC")
+    time_sync_timeout_s: float = _opt(5.0, min=0.1, max=60.0, doc="wait this long for time sync at start-up")
+    power_on_timeout_s: float = _opt(20.0, min=0.1, max=120.0, doc="motors not on after this: fail")
+    stand_timeout_s: float = _opt(10.0, min=0.1, max=120.0, doc="not standing after this: fail")
+    arm_move_timeout_s: float = _opt(10.0, min=0.1, max=120.0, doc="unstow/stow not done after this: fail")
+    grasp_timeout_s: float = _opt(30.0, min=0.5, max=600.0, doc="Manipulation API grasp not done after this: stop")
+    state_timeout_s: float = _opt(0.5, min=0.01, max=60.0, doc="no fresh robot state for this long: disconnected")
+    retry_backoff_s: tuple[float, float] = _opt((0.1, 2.0), doc="first and largest wait between reconnection tries")
+    lease_keepalive_s: float = _opt(1.0, min=0.05, max=30.0, doc="lease retain interval")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        first, largest = self.retry_backoff_s
+        if not 0.001 <= first <= largest <= 60.0:
+            raise ConfigError(f"retry_backoff_s: {list(self.retry_backoff_s)} must be [first, largest] seconds with "
+                              "0.001 <= first <= largest <= 60")
+
+
+@dataclass(frozen=True)
 class Config(_Section):
     """The root of the configuration tree."""
 
@@ -311,6 +364,8 @@ class Config(_Section):
     sim: SimConfig = field(default_factory=SimConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    spot: SpotConfig = field(default_factory=SpotConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
     log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 

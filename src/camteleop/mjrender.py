@@ -105,6 +105,20 @@ class OffscreenRenderer:
         depth_m[depth_m >= 0.999 * far_m] = np.nan
         return rgb, depth_m
 
+    def segmentation(self, data: Any, camera: str | int) -> NDArray[np.int64]:
+        """The geom id seen at each pixel (H x W; -1 where no geom is seen)."""
+        mujoco = import_mujoco()
+        r = self._renderer
+        r.update_scene(data, camera=camera)
+        r.enable_segmentation_rendering()
+        try:
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        ids = seg[..., 0].astype(np.int64)
+        ids[seg[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
+        return ids
+
     def close(self) -> None:
         """Free the GL context."""
         self._renderer.close()

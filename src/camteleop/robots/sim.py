@@ -485,6 +485,24 @@ class SimRobot(RobotBackend):
             self._renderer = OffscreenRenderer(self._model, self._config.camera_height, self._config.camera_width)
         return self._renderer.render(self._data, camera, depth)
 
+    def render_segmentation(self, camera: str = "hand") -> NDArray[np.int64]:
+        """The geom id seen at each pixel of a camera (H x W, -1 = background)."""
+        self._camera_id(camera)
+        if self._renderer is None:
+            self._renderer = OffscreenRenderer(self._model, self._config.camera_height, self._config.camera_width)
+        return self._renderer.segmentation(self._data, camera)
+
+    def object_geoms(self) -> dict[int, str]:
+        """Geom id -> name of the graspable object it belongs to."""
+        import mujoco
+
+        m = self._model
+        out: dict[int, str] = {}
+        for name in self.object_names:
+            body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"obj_{name}")
+            out.update({g: name for g in range(m.ngeom) if int(m.geom_bodyid[g]) == body})
+        return out
+
     def rgbd_frame(self, camera: str = "hand") -> RGBDFrame:
         """Render a camera as an :class:`RGBDFrame` (color, depth in metres, intrinsics, sim time)."""
         rgb, depth_m = self.render(camera, depth=True)
