@@ -21,7 +21,7 @@ from camteleop.geometry import FloatArray, rotation_from_rotvec
 from camteleop.types import Gesture, Intrinsics, RGBDFrame
 from camteleop.virtual.hand_model import gesture_landmarks_m
 from camteleop.virtual.scene import SceneConfig, SceneRenderer
-from camteleop.virtual.script import OperatorScript, demo_script
+from camteleop.virtual.script import ScriptLike, demo_script
 
 _TRUTH_KEPT = 256  # frames of ground truth kept for the trackers and evaluation
 
@@ -63,7 +63,7 @@ class SyntheticSource(FrameSource):
         seed: Seed of the depth noise.
     """
 
-    def __init__(self, cfg: CameraConfig, script: OperatorScript | None = None, scene: SceneConfig | None = None,
+    def __init__(self, cfg: CameraConfig, script: ScriptLike | None = None, scene: SceneConfig | None = None,
                  seed: int = 0) -> None:
         super().__init__(cfg)
         self.script = script or demo_script()
@@ -134,9 +134,15 @@ class SyntheticSource(FrameSource):
         forearm = p_wrist_camera - self._renderer.p_shoulder_camera
         x = forearm / np.linalg.norm(forearm)
         down = camera_T_marker.rotation @ np.array([0.0, -1.0, 0.0])
-        z0 = down - (down @ x) * x
-        z0 /= np.linalg.norm(z0)
-        z = rotation_from_rotvec(x * op.roll_rad) @ z0
+        if op.palm_phi_rad is not None and abs(x[2]) > 0.2:
+            # Turn the palm so its normal's image-plane direction is phi (what the paper's roll measures).
+            c, s = np.cos(op.palm_phi_rad), np.sin(op.palm_phi_rad)
+            z = np.array([c, s, -(c * x[0] + s * x[1]) / x[2]])
+            z /= np.linalg.norm(z)
+        else:
+            z0 = down - (down @ x) * x
+            z0 /= np.linalg.norm(z0)
+            z = rotation_from_rotvec(x * op.roll_rad) @ z0
         camera_R_hand = np.column_stack([x, np.cross(z, x), z])
         hand = None
         if op.gesture is not Gesture.NONE and op.gesture in (Gesture.OPEN_PALM, Gesture.FIST, Gesture.ONE,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -38,12 +39,26 @@ class OperatorTruth:
     gesture: Gesture
     roll_rad: float
     speed_mps: float
+    palm_phi_rad: float | None = None  # if set: turn the palm so the image-plane normal has this angle
 
 
 def minimum_jerk(s: float) -> float:
     """Minimum-jerk time scaling: 0 -> 0, 1 -> 1, zero velocity and acceleration at both ends."""
     s = min(max(s, 0.0), 1.0)
     return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class ScriptLike(Protocol):
+    """Anything that says where the operator is at a time: a fixed script or a reactive virtual operator."""
+
+    name: str
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the performance, seconds."""
+
+    def at(self, t_s: float) -> OperatorTruth:
+        """The operator at time ``t_s`` (called with increasing times)."""
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,94 @@
+"""The paper's task for the virtual operator: pick two objects from the table and place them in the storage box.
+
+The operator's goals are computed from the scene as a person would judge them by eye (the true object
+positions), while the robot side only ever sees the operator through the camera. In manual mode the operator
+positions the gripper and closes and opens it; in semi-autonomous mode the operator brings the hand over the
+object and closes the fist, and the robot's grasp routine does the rest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from camteleop.autonomy.grasp import OBJECT_MODELS, SHOULDER_BODY_M, plan_topdown_grasp
+from camteleop.config import GraspConfig
+from camteleop.robots.scenes import SceneSpec
+from camteleop.robots.spot_model import BODY_HEIGHT_M
+from camteleop.types import Gesture
+from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
+
+#: Where the operator holds the gripper between tasks (body frame, metres).
+HOME_BODY_M = np.array([0.62, 0.0, 0.30])
+CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
+RELEASE_HEIGHT_M = 0.05  # hand height above the box floor's frame when releasing
+
+G = Gesture
+
+
+def _yaw(p_body: np.ndarray) -> float:
+    return float(np.arctan2(p_body[1] - SHOULDER_BODY_M[1], p_body[0] - SHOULDER_BODY_M[0]))
+
+
+def _object_top_body(scene: SceneSpec, name: str) -> np.ndarray:
+    obj = scene.object(name)
+    top = max(s.pos_m[2] + s.size[-1] for s in obj.shapes)
+    return np.array([obj.pos_m[0], obj.pos_m[1], obj.pos_m[2] + top - BODY_HEIGHT_M])
+
+
+def _box_body(scene: SceneSpec) -> np.ndarray:
+    box = next(o for o in scene.obstacles if o.kind == "storage_box")
+    return np.array([box.pos_m[0], box.pos_m[1], box.pos_m[2] - BODY_HEIGHT_M])
+
+
+def _carry_to_box(scene: SceneSpec, p_from: np.ndarray, yaw_from: float, gesture: Gesture) -> list[Phase]:
+    """Lift, go around the other objects to the box, release there."""
+    box = _box_body(scene)
+    up = np.array([p_from[0], p_from[1], CARRY_HEIGHT_M])
+    via = np.array([0.5 * (p_from[0] + box[0]) - 0.05, 0.5 * (p_from[1] + box[1]), CARRY_HEIGHT_M])
+    above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
+    release = np.array([box[0], box[1], RELEASE_HEIGHT_M])
+    return [
+        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
+        MoveTo(via, _yaw(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
+        MoveTo(above_box, _yaw(box), gesture, "above the box", speed_mps=0.5, hold_s=0.2, correct=False),
+        Show(G.NONE, 0.5, "hand out of view while carrying (the gripper must stay closed)"),
+        MoveTo(release, _yaw(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
+        Show(G.OPEN_PALM, 1.0, "release"),
+        MoveTo(above_box, _yaw(box), G.OPEN_PALM, "out of the box", speed_mps=0.4, hold_s=0.2, correct=False),
+    ]
+
+
+def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) -> list[Phase]:
+    """One finger for manual mode; for each object: aim above it, descend, fist, carry, open palm."""
+    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.ONE, 1.0, "one finger: manual mode"),
+                           MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
+    for name in objects:
+        plan = plan_topdown_grasp(name, _object_top_body(scene, name), OBJECT_MODELS[scene.object(name).label],
+                                  grasp)
+        yaw = _yaw(plan.body_T_grasp.translation)
+        phases += [
+            MoveTo(plan.body_T_pregrasp.translation, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8),
+            MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.15,
+                   hold_s=1.2),
+            Show(G.FIST, 1.2, f"fist: close on the {name}"),
+            *_carry_to_box(scene, plan.body_T_grasp.translation, yaw, G.FIST),
+        ]
+    phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
+    return phases
+
+
+def semi_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) -> list[Phase]:
+    """Two fingers for semi-autonomous mode; for each object: hand over it, fist, wait, carry, open palm."""
+    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.TWO, 1.0, "two fingers: semi mode"),
+                           MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
+    for name in objects:
+        top = _object_top_body(scene, name)
+        above = top + np.array([0.0, 0.0, grasp.approach_height_m + 0.12])
+        phases += [
+            MoveTo(above, _yaw(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8),
+            Show(G.FIST, 0.6, f"fist over the {name}: grasp it"),
+            FollowRobot(G.FIST, "the robot grasps; the hand follows"),
+            *_carry_to_box(scene, np.array([top[0], top[1], CARRY_HEIGHT_M]), _yaw(top), G.FIST),
+        ]
+    phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
+    return phases

@@ -1,0 +1,218 @@
+"""A reactive virtual operator: performs a pick-and-place task the way a person watching the robot would.
+
+The task is a list of phases with goals in the robot's body frame (a person thinks "put the gripper above
+the can", not in marker coordinates). The operator turns each goal into a wrist position through the inverse
+of the operator->robot mapping, moves there with minimum-jerk motion at human speeds, shows the phase's
+gesture, and, like a person, corrects small misses by watching where the robot's hand really is. While the
+robot grasps on its own, the operator's hand follows the robot's. It implements the ``ScriptLike`` protocol
+the synthetic camera renders from.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from camteleop.config import ControlConfig
+from camteleop.control.mapping import axis_matrix
+from camteleop.geometry import FloatArray, Pose
+from camteleop.types import Gesture
+from camteleop.virtual.script import OperatorTruth, minimum_jerk
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class OperatorView:
+    """What the operator can see of the robot: its hand pose and whether the grasp routine is running."""
+
+    body_T_hand: Pose
+    auto_running: bool = False
+
+
+class Phase(abc.ABC):
+    """One step of the task."""
+
+    gesture: Gesture
+    label: str
+
+    @abc.abstractmethod
+    def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
+        """Body-frame hand position and yaw (radians) the operator aims for."""
+
+    @abc.abstractmethod
+    def finished(self, elapsed_s: float, view: OperatorView) -> bool:
+        """Whether the phase is over."""
+
+    correct = False  # close the loop on the robot's hand (small corrections, as a person does)
+    move_s = 0.0  # the minimum-jerk move to the goal takes this long (0: hold the current wrist)
+
+
+@dataclass
+class MoveTo(Phase):
+    """Move the robot's hand to a pose, then hold it there a while."""
+
+    p_body: FloatArray
+    yaw_rad: float
+    gesture: Gesture
+    label: str
+    speed_mps: float = 0.35
+    hold_s: float = 0.6
+    correct: bool = True
+    min_move_s: float = 0.6
+
+    def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
+        """See :meth:`Phase.goal`."""
+        return np.asarray(self.p_body, float), self.yaw_rad
+
+    def finished(self, elapsed_s: float, view: OperatorView) -> bool:
+        """See :meth:`Phase.finished`."""
+        return elapsed_s >= self.move_s + self.hold_s
+
+
+@dataclass
+class Show(Phase):
+    """Keep the hand where it is and show a gesture for a while (``Gesture.NONE``: hide the hand)."""
+
+    gesture: Gesture
+    duration_s: float
+    label: str
+    correct: bool = False
+    _hold: tuple[FloatArray, float] | None = None
+
+    def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
+        """See :meth:`Phase.goal`."""
+        assert self._hold is not None
+        return self._hold
+
+    def finished(self, elapsed_s: float, view: OperatorView) -> bool:
+        """See :meth:`Phase.finished`."""
+        return elapsed_s >= self.duration_s
+
+
+@dataclass
+class FollowRobot(Phase):
+    """Keep the gesture and let the hand follow the robot's until the grasp routine ends (or a timeout)."""
+
+    gesture: Gesture
+    label: str
+    timeout_s: float = 30.0
+    min_s: float = 0.5
+
+    def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
+        """See :meth:`Phase.goal`."""
+        r = view.body_T_hand.rotation
+        return view.body_T_hand.translation.copy(), float(np.arctan2(r[1, 2], r[0, 2]))
+
+    def finished(self, elapsed_s: float, view: OperatorView) -> bool:
+        """See :meth:`Phase.finished`."""
+        return (elapsed_s >= self.min_s and not view.auto_running) or elapsed_s >= self.timeout_s
+
+
+class VirtualOperator:
+    """Runs the phases against a live view of the robot.
+
+    Args:
+        phases: The task.
+        control: The mapping settings the robot side uses (axis map, scale, offset); the operator inverts them.
+        view: Called at each frame time for what the operator sees of the robot.
+        name: For logs and reports.
+        correction_gain: Per-second share of the observed miss corrected while holding a pose.
+    """
+
+    def __init__(self, phases: Sequence[Phase], control: ControlConfig, view: Callable[[], OperatorView],
+                 name: str = "task", correction_gain: float = 1.5) -> None:
+        self.name = name
+        self.phases = list(phases)
+        self._view = view
+        self._a = axis_matrix(control.axis_map)
+        self._scale = control.scale
+        self._offset = np.asarray(control.offset_m, float)
+        self._gain = correction_gain
+        self._i = -1
+        self._phase_t0 = 0.0
+        self._last_t = 0.0
+        self._start_marker = np.zeros(3)
+        self._goal_marker = np.zeros(3)
+        self._yaw0 = 0.0
+        self._yaw1 = 0.0
+        self._correction = np.zeros(3)
+        self._wrist = np.zeros(3)
+        self._speed = 0.0
+        self.done = False
+        self.log: list[tuple[float, str]] = []
+
+    @property
+    def duration_s(self) -> float:
+        """Unknown in advance (the operator reacts); a generous bound for progress bars."""
+        return 60.0 * len(self.phases)
+
+    @property
+    def phase(self) -> Phase | None:
+        """The current phase."""
+        return self.phases[self._i] if 0 <= self._i < len(self.phases) else None
+
+    def marker_from_body(self, p_body: FloatArray) -> FloatArray:
+        """The wrist position (marker frame) the absolute mapping sends to ``p_body``."""
+        return self._a.T @ ((np.asarray(p_body, float) - self._offset) / self._scale)
+
+    def at(self, t_s: float) -> OperatorTruth:
+        """The operator at time ``t_s`` (times must increase)."""
+        view = self._view()
+        dt = max(t_s - self._last_t, 0.0)
+        self._last_t = t_s
+        if self._i < 0:
+            self._wrist = self.marker_from_body(view.body_T_hand.translation)
+            self._start(0, t_s, view)
+        phase = self.phase
+        while phase is not None and phase.finished(t_s - self._phase_t0, view):
+            self._start(self._i + 1, t_s, view)
+            phase = self.phase
+        if phase is None:
+            self.done = True
+            return OperatorTruth(t_s, self._wrist.copy(), Gesture.NONE, 0.0, 0.0)
+        elapsed = t_s - self._phase_t0
+        p_goal_body, yaw = phase.goal(view)
+        if isinstance(phase, FollowRobot):
+            target = self.marker_from_body(p_goal_body)
+            wrist = self._wrist + min(1.0, 4.0 * dt) * (target - self._wrist)
+            self._yaw1 = yaw
+            phi = yaw
+        else:
+            s = minimum_jerk(elapsed / phase.move_s) if phase.move_s > 0 else 1.0
+            if phase.correct and s >= 1.0:
+                # Watch the robot's hand and nudge the wrist to cancel the remaining miss.
+                miss_body = p_goal_body - view.body_T_hand.translation
+                step = np.clip(self._gain * dt * (self._a.T @ miss_body) / self._scale, -0.01, 0.01)
+                self._correction += step
+            wrist = self._start_marker + s * (self._goal_marker - self._start_marker) + self._correction
+            phi = self._yaw0 + s * (self._yaw1 - self._yaw0)
+        self._speed = float(np.linalg.norm(wrist - self._wrist) / dt) if dt > 0 else 0.0
+        self._wrist = wrist
+        return OperatorTruth(t_s, wrist.copy(), phase.gesture, 0.0, self._speed, palm_phi_rad=phi)
+
+    def _start(self, i: int, t_s: float, view: OperatorView) -> None:
+        self._i = i
+        self._phase_t0 = t_s
+        phase = self.phase
+        if phase is None:
+            self.log.append((t_s, "done"))
+            log.info("virtual operator: task %s done at %.1f s", self.name, t_s)
+            return
+        self.log.append((t_s, phase.label))
+        log.debug("virtual operator: %s", phase.label)
+        self._start_marker = self._wrist.copy()
+        self._yaw0 = self._yaw1
+        self._correction = np.zeros(3)
+        if isinstance(phase, Show):
+            phase._hold = (self._offset + self._scale * self._a @ self._wrist, self._yaw1)
+        p_goal_body, yaw = phase.goal(view)
+        self._goal_marker = self.marker_from_body(p_goal_body)
+        self._yaw1 = yaw
+        if isinstance(phase, MoveTo):
+            distance = float(np.linalg.norm(self._goal_marker - self._start_marker))
+            phase.move_s = max(phase.min_move_s, distance * self._scale / phase.speed_mps)
