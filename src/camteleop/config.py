@@ -354,6 +354,61 @@ class SpotConfig(_Section):
 
 
 @dataclass(frozen=True)
+class SafetyConfig(_Section):
+    """The safety layer between the controller and any robot: IK, collision checks, limits (camteleop.safety)."""
+
+    rate_hz: float = _opt(100.0, min=10.0, max=1000.0, doc="safety loop rate; each IK step covers 1/rate_hz")
+    stale_after_s: float = _opt(0.3, min=0.01, max=10.0, doc="a command older than this is stale: hold")
+    lost_after_s: float = _opt(1.0, min=0.0, max=60.0, doc="no fresh command for this long: re-engage carefully")
+    reengage_stable_ticks: int = _opt(10, min=1, max=10000, doc="re-engage after this many fresh, steady commands")
+    reengage_jump_m: float = _opt(0.05, min=0.001, max=2.0, doc="re-engaging: a target jump above this restarts")
+    reengage_speed_m_s: float = _opt(0.25, min=0.01, max=2.0, doc="re-engaging: hand speed until on target")
+    reengage_plan_distance_m: float = _opt(0.3, min=0.0, max=5.0, doc="re-engaging further away: planned move")
+    max_linear_speed_m_s: float = _opt(0.5, min=0.01, max=2.0, doc="hand linear speed limit")
+    max_angular_speed_rad_s: float = _opt(1.5, min=0.05, max=10.0, doc="hand angular speed limit")
+    joint_speed_limits_rad_s: tuple[float, float, float, float, float, float] = _opt(
+        (1.0, 1.0, 1.0, 1.5, 1.5, 1.5), doc="sh0..wr1 speed limits (below the servos' 1.5-2 rad/s)")
+    joint_accel_limits_rad_s2: tuple[float, float, float, float, float, float] = _opt(
+        (8.0, 8.0, 8.0, 15.0, 15.0, 15.0), doc="sh0..wr1 acceleration limits")
+    collision_margin_m: float = _opt(0.02, min=0.0, max=0.2, doc="clearance the IK keeps from body, legs, scene")
+    self_collision_margin_m: float = _opt(0.015, min=0.0, max=0.2,
+                                          doc="clearance the IK keeps between arm links (stow has 15.7 mm)")
+    check_margin_m: float = _opt(0.01, min=0.0, max=0.2, doc="a command closer than this to anything is rejected")
+    detection_distance_m: float = _opt(0.06, min=0.005, max=0.5,
+                                       doc="IK constrains pairs closer than this (> margin + one tick of motion)")
+    collision_gain: float = _opt(0.5, min=0.01, max=1.0, doc="share of the gap above the margin one IK step may close")
+    slowdown_distance_m: float = _opt(0.03, min=0.0, max=0.5, doc="slow down within this of the margin (0: never)")
+    slowdown_min_scale: float = _opt(0.25, min=0.01, max=1.0, doc="share of full speed left at the margin")
+    reach_m: float = _opt(0.984, min=0.1, max=2.0, doc="workspace sphere radius around the shoulder")
+    shoulder_m: tuple[float, float, float] = _opt((0.292, 0.0, 0.188), doc="workspace sphere centre (body frame)")
+    min_floor_height_m: float = _opt(0.08, min=0.0, max=1.0, doc="hand targets at least this high above the floor")
+    min_table_height_m: float = _opt(0.03, min=0.0, max=1.0, doc="hand targets this high above a table they are over")
+    body_keepout_m: float = _opt(0.06, min=0.0, max=1.0, doc="keep-out box = body collision box grown by this")
+    position_cost: float = _opt(1.0, min=0.0, max=100.0, doc="IK weight of the hand position (per metre)")
+    roll_cost: float = _opt(0.3, min=0.0, max=100.0, doc="IK weight of the roll about the hand's x axis (per rad)")
+    pitch_yaw_cost: float = _opt(0.05, min=0.0, max=100.0,
+                                 doc="IK weight of pitch and yaw in position_roll mode (per rad; full: roll_cost)")
+    posture_cost: float = _opt(0.01, min=0.0, max=10.0, doc="IK pull towards the ready posture (per rad)")
+    ik_damping: float = _opt(1e-3, min=0.0, max=1.0, doc="IK Levenberg-Marquardt damping (slows near singularities)")
+    plan_timeout_s: float = _opt(1.0, min=0.01, max=60.0, doc="OMPL RRTConnect time budget per planned move")
+    plan_resolution: float = _opt(0.001, min=1e-5, max=0.1, doc="validity checking resolution, share of the extent")
+    plan_retry_s: float = _opt(1.0, min=0.0, max=60.0, doc="after a failed plan, wait this long before replanning")
+    log_interval_s: float = _opt(1.0, min=0.0, max=60.0, doc="repeat a decision's log line at most this often")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("joint_speed_limits_rad_s", "joint_accel_limits_rad_s2"):
+            if min(getattr(self, name)) <= 0:
+                raise ConfigError(f"{name}: every limit must be positive, got {getattr(self, name)}")
+        for name in ("collision_margin_m", "self_collision_margin_m"):
+            if getattr(self, name) <= self.check_margin_m:
+                raise ConfigError(f"{name}: {getattr(self, name)} must exceed check_margin_m ({self.check_margin_m}) "
+                                  "or the IK's own commands would be rejected")
+        if self.detection_distance_m <= max(self.collision_margin_m, self.self_collision_margin_m):
+            raise ConfigError(f"detection_distance_m: {self.detection_distance_m} must exceed the collision margins")
+
+
+@dataclass(frozen=True)
 class Config(_Section):
     """The root of the configuration tree."""
 
@@ -366,6 +421,7 @@ class Config(_Section):
     control: ControlConfig = field(default_factory=ControlConfig)
     spot: SpotConfig = field(default_factory=SpotConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     log_level: str = _opt("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 

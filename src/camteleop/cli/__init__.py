@@ -18,7 +18,7 @@ from camteleop.errors import CamTeleopError
 log = logging.getLogger(__name__)
 
 # Command modules, in the order `camteleop --help` lists them.
-COMMANDS = ("calibrate", "classify_hand", "track", "record", "bench", "demo")
+COMMANDS = ("calibrate", "classify_hand", "track", "record", "bench", "demo", "sim", "sim_spot")
 
 
 def build_parser() -> argparse.ArgumentParser:

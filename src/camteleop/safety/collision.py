@@ -1,0 +1,413 @@
+"""The collision model of the robot in its scene, and the checker every command passes before it is sent.
+
+:class:`CollisionModel` compiles its own MuJoCo model from the same :class:`~camteleop.robots.scenes.SceneSpec`
+as the simulation (so it works the same beside a real Spot, fed with measured joints): the arm, the gripper with
+its jaw, the body and legs, the floor, the obstacles, and the objects as static bodies whose poses the caller
+updates. Only the pairs that matter generate contacts:
+
+* arm and gripper against body, legs, environment and objects (contype/conaffinity rewritten so that nothing
+  else touches: objects resting on the table, feet on the floor are not "collisions");
+* the arm's own non-adjacent links (:data:`~camteleop.robots.spot_model.ARM_SELF_COLLISION_PAIRS`, explicit
+  MuJoCo pairs: the physics ignores them).
+
+The shoulder housing is a capsule on the sh0 axis, so its distance to anything static never changes; it only
+takes part in the self-collision pairs (otherwise its constant 13 mm gap to the body would count as a violation).
+
+Every collision geom gets the model's contact distance as its MuJoCo margin, so one ``mj_collision`` call (C
+broadphase and narrowphase) returns every pair closer than that distance with its signed distance, points and
+normal. The IK model adds sphere proxies at both ends of every arm and gripper capsule: a capsule lying flat
+against a box has one closest point that jumps between its ends, the end spheres constrain both.
+
+Frames: poses in and out are in the Spot ``body`` frame; the model's world frame has the floor at z = 0 and the
+body frame at :data:`~camteleop.robots.spot_model.WORLD_T_BODY`. Units: metres, radians.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from camteleop.errors import InvalidInputError
+from camteleop.geometry import Pose
+from camteleop.mjrender import import_mujoco
+from camteleop.robots.base import ARM_JOINT_NAMES, JAW_OPEN_RAD, NUM_ARM_JOINTS, SPOT_JAW_JOINT
+from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec, build_xml, get_scene
+from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M, COLLISION_BITS
+
+log = logging.getLogger(__name__)
+
+_MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
+_MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
+_STATIC_MASK = sum(COLLISION_BITS.values()) & ~_MOVING_MASK
+#: Geoms that only take part in self-collision pairs (see the module docstring).
+SELF_ONLY_GEOMS = ("arm_sh0_housing",)
+PROXY_SUFFIX = "_proxy"
+
+
+def arm_vector(q_arm_rad: ArrayLike, name: str = "q_arm_rad") -> NDArray[np.float64]:
+    """Six joint angles as a float array; NaN and inf are kept (callers reject them), wrong shapes raise."""
+    try:
+        q = np.asarray(q_arm_rad, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be {NUM_ARM_JOINTS} joint angles (radians), got {q_arm_rad!r}") \
+            from None
+    if q.shape != (NUM_ARM_JOINTS,):
+        raise InvalidInputError(f"{name} must hold {NUM_ARM_JOINTS} joint angles {ARM_JOINT_NAMES}, got {q.size}")
+    return q
+
+
+class CollisionModel:
+    """A compiled robot + scene model that reports every relevant pair closer than ``contact_distance_m``.
+
+    Args:
+        scene: A registered scene name or a :class:`SceneSpec` (the same one the simulation uses).
+        contact_distance_m: Pairs closer than this generate contacts (MuJoCo geom margin), metres.
+        proxies: Add sphere proxies at the ends of the arm and gripper capsules (for the IK).
+
+    Raises:
+        ConfigError: Unknown scene.
+        InvalidInputError: Bad contact distance.
+        DependencyError: MuJoCo is missing.
+    """
+
+    def __init__(self, scene: str | SceneSpec = DEFAULT_SCENE, *, contact_distance_m: float = 0.05,
+                 proxies: bool = False) -> None:
+        if not (math.isfinite(contact_distance_m) and 0.0 < contact_distance_m <= 1.0):
+            raise InvalidInputError(f"contact_distance_m must be in (0, 1] m, got {contact_distance_m}")
+        mujoco = import_mujoco()
+        self._mujoco = mujoco
+        self.scene: SceneSpec = get_scene(scene) if isinstance(scene, str) else scene
+        self.contact_distance_m = float(contact_distance_m)
+        self.model: Any = self._compile(mujoco, proxies)
+        self.data: Any = mujoco.MjData(self.model)
+        m = self.model
+        self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ARM_JOINT_NAMES])
+        # A slice writes qpos faster than an index array (the arm joints come first in the model).
+        first = int(self.arm_qadr[0])
+        contiguous = bool(np.array_equal(self.arm_qadr, np.arange(first, first + NUM_ARM_JOINTS)))
+        self._arm_q: Any = slice(first, first + NUM_ARM_JOINTS) if contiguous else self.arm_qadr
+        self.arm_dofadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in ARM_JOINT_NAMES])
+        self.jaw_qadr = int(m.jnt_qposadr[m.joint(SPOT_JAW_JOINT.name).id])
+        self.jaw_dofadr = int(m.jnt_dofadr[m.joint(SPOT_JAW_JOINT.name).id])
+        self.hand_site = int(m.site("hand").id)
+        self.geom_names: tuple[str, ...] = tuple(
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}" for g in range(m.ngeom))
+        #: Per geom: True for arm and gripper geoms (and their proxies).
+        self.geom_moving = np.array([int(c) in _MOVING_BITS or n in SELF_ONLY_GEOMS
+                                     for c, n in zip(m.geom_contype, self.geom_names, strict=True)])
+        #: Per geom: its body id, and whether that body moves with the arm (has joints above it).
+        self.geom_body = np.asarray(m.geom_bodyid, dtype=np.int64)
+        self.body_static = np.asarray(m.body_weldid, dtype=np.int64)[self.geom_body] == 0
+        self._object_body = {o.name: int(m.body(o.body_name).id) for o in self.scene.objects}
+        self._object_geoms = {o.name: np.flatnonzero(self.geom_body == b) for o, b in
+                              zip(self.scene.objects, self._object_body.values(), strict=True)}
+        self._object_types = {name: (m.geom_contype[g].copy(), m.geom_conaffinity[g].copy())
+                              for name, g in self._object_geoms.items()}
+        self._excluded: frozenset[str] = frozenset()
+        self.set_configuration(np.zeros(NUM_ARM_JOINTS), 0.0)
+
+    def _compile(self, mujoco: Any, proxies: bool) -> Any:
+        spec = mujoco.MjSpec.from_string(build_xml(self.scene, camera_width=16, camera_height=16))
+        for joint in list(spec.joints):
+            if joint.type == mujoco.mjtJoint.mjJNT_FREE:
+                spec.delete(joint)  # objects become static bodies placed by set_object_pose
+        for actuator in list(spec.actuators):
+            spec.delete(actuator)
+        margin = self.contact_distance_m
+        for geom in list(spec.geoms):
+            if geom.contype == 0 and geom.conaffinity == 0:
+                spec.delete(geom)  # visual only
+                continue
+            if geom.name in SELF_ONLY_GEOMS:
+                geom.contype = geom.conaffinity = 0
+            elif int(geom.contype) in _MOVING_BITS:
+                geom.conaffinity = _STATIC_MASK
+            else:
+                geom.conaffinity = _MOVING_MASK
+            geom.margin = margin
+            geom.gap = 0.0
+        if proxies:
+            first = spec.compile()
+            for geom in list(spec.geoms):
+                if int(geom.contype) not in _MOVING_BITS or geom.type != mujoco.mjtGeom.mjGEOM_CAPSULE:
+                    continue
+                gid = first.geom(geom.name).id
+                rot = np.zeros(9)
+                mujoco.mju_quat2Mat(rot, first.geom_quat[gid])
+                axis = rot.reshape(3, 3)[:, 2]
+                radius, half = float(first.geom_size[gid][0]), float(first.geom_size[gid][1])
+                for end, sign in (("a", -1.0), ("b", 1.0)):
+                    geom.parent.add_geom(name=f"{geom.name}{PROXY_SUFFIX}_{end}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                                         size=[radius, 0.0, 0.0], pos=first.geom_pos[gid] + sign * half * axis,
+                                         contype=geom.contype, conaffinity=geom.conaffinity, margin=margin,
+                                         group=5, density=0.0)
+        for name1, name2 in ARM_SELF_COLLISION_PAIRS:
+            spec.add_pair(geomname1=name1, geomname2=name2, margin=margin, gap=0.0)
+        return spec.compile()
+
+    # ---- scene state -----------------------------------------------------------------------------------
+
+    @property
+    def object_names(self) -> tuple[str, ...]:
+        """The scene's objects (bodies ``obj_<name>``)."""
+        return tuple(self._object_body)
+
+    def _object_key(self, name: str) -> str:
+        key = name[4:] if name.startswith("obj_") else name
+        if key not in self._object_body:
+            raise InvalidInputError(f"no object {name!r} in scene {self.scene.name!r}; objects: "
+                                    f"{list(self._object_body)}")
+        return key
+
+    def set_object_pose(self, name: str, body_T_object: Pose) -> None:
+        """Move an object (``body_T_object``: origin at the centre of its base, body frame)."""
+        key = self._object_key(name)
+        b = self._object_body[key]
+        quat = np.zeros(4)
+        self._mujoco.mju_mat2Quat(quat, np.ascontiguousarray(body_T_object.rotation).reshape(9))
+        self.model.body_pos[b] = np.add(body_T_object.translation, (0.0, 0.0, BODY_HEIGHT_M))
+        self.model.body_quat[b] = quat
+
+    def object_pose(self, name: str) -> Pose:
+        """``body_T_object`` as this model has it."""
+        b = self._object_body[self._object_key(name)]
+        rot = np.zeros(9)
+        self._mujoco.mju_quat2Mat(rot, self.model.body_quat[b])
+        return Pose(rot.reshape(3, 3), self.model.body_pos[b] - (0.0, 0.0, BODY_HEIGHT_M))
+
+    @property
+    def excluded_objects(self) -> frozenset[str]:
+        """Objects the arm may touch (the grasp target, the held object)."""
+        return self._excluded
+
+    def set_excluded_objects(self, names: Iterable[str]) -> None:
+        """Let the arm touch these objects (their contacts are switched off); all others are obstacles."""
+        keys = frozenset(self._object_key(n) for n in names)
+        for name, geoms in self._object_geoms.items():
+            contype, conaffinity = self._object_types[name]
+            off = name in keys
+            self.model.geom_contype[geoms] = 0 if off else contype
+            self.model.geom_conaffinity[geoms] = 0 if off else conaffinity
+        self._excluded = keys
+
+    # ---- queries ---------------------------------------------------------------------------------------
+
+    def set_configuration(self, q_arm_rad: NDArray[np.float64], jaw_open_fraction: float,
+                          data: Any = None) -> None:
+        """Write joints into ``data`` (default: this model's) and run the kinematics (no collision yet)."""
+        d = self.data if data is None else data
+        d.qpos[self._arm_q] = q_arm_rad
+        d.qpos[self.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
+        self._mujoco.mj_kinematics(self.model, d)
+
+    def collide(self, data: Any = None) -> int:
+        """Run MuJoCo's collision detection on ``data`` (kinematics must be current); return the contact count."""
+        d = self.data if data is None else data
+        self._mujoco.mj_collision(self.model, d)
+        return int(d.ncon)
+
+    def hand_pose(self, data: Any = None) -> Pose:
+        """``body_T_hand`` from ``data`` (kinematics must be current)."""
+        return Pose(*self.hand_rt(data))
+
+    def hand_rt(self, data: Any = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``body_T_hand`` as (rotation 3x3, position) copies, without building a :class:`Pose`."""
+        d = self.data if data is None else data
+        return (d.site_xmat[self.hand_site].reshape(3, 3).copy(),
+                d.site_xpos[self.hand_site] - (0.0, 0.0, BODY_HEIGHT_M))
+
+    def pair_name(self, geom1: int, geom2: int) -> tuple[str, str]:
+        """Geom names of a contact, proxies reported as their capsule."""
+        def base(g: int) -> str:
+            name = self.geom_names[g]
+            cut = name.find(PROXY_SUFFIX)
+            return name if cut < 0 else name[:cut]
+        return base(geom1), base(geom2)
+
+    def is_self_pair(self, geom1: int, geom2: int) -> bool:
+        """Both geoms move with the arm (a self-collision pair)."""
+        return bool(self.geom_moving[geom1] and self.geom_moving[geom2])
+
+
+@dataclass(frozen=True)
+class CollisionReport:
+    """The verdict on one configuration.
+
+    Attributes:
+        ok: Finite, within the joint limits, and every relevant pair at least its margin apart.
+        min_distance_m: Smallest signed distance found (negative: penetration), capped at the checker's
+            report distance; NaN for a non-finite configuration.
+        closest: Geom names of the pair closest to its margin, or None when nothing is within the report distance.
+        reason: Why it failed ("" when ok).
+    """
+
+    ok: bool
+    min_distance_m: float
+    closest: tuple[str, str] | None = None
+    reason: str = ""
+
+
+class CollisionChecker:
+    """Checks joint configurations against the scene with a safety margin (MuJoCo contacts with margins).
+
+    Args:
+        scene: A registered scene name or a :class:`SceneSpec`.
+        margin_m: Configurations with any relevant pair closer than this are rejected, metres.
+        report_distance_m: Distances are measured up to this (a clearance beyond it reads as this value).
+        self_margin_m: The margin between the arm's own links (default: ``margin_m``), metres.
+    """
+
+    def __init__(self, scene: str | SceneSpec = DEFAULT_SCENE, *, margin_m: float = 0.01,
+                 report_distance_m: float = 0.05, self_margin_m: float | None = None) -> None:
+        self_margin = margin_m if self_margin_m is None else self_margin_m
+        for name, value in (("margin_m", margin_m), ("self_margin_m", self_margin)):
+            if not (math.isfinite(value) and 0.0 <= value < report_distance_m):
+                raise InvalidInputError(f"{name} must be in [0, report_distance_m={report_distance_m}), got {value}")
+        self.margin_m = float(margin_m)
+        self.self_margin_m = float(self_margin)
+        self.report_distance_m = float(report_distance_m)
+        self.collision = CollisionModel(scene, contact_distance_m=report_distance_m, proxies=False)
+        # A second model whose contacts start at the margin: the yes/no check skips the narrowphase of every
+        # pair that is merely near (the planner calls it thousands of times per plan).
+        self._fast = CollisionModel(self.collision.scene, contact_distance_m=max(margin_m, self_margin, 1e-4),
+                                    proxies=False)
+        self._fast_data = self._fast.data
+        self._lower = self.collision.model.jnt_range[self.collision.arm_qadr, 0].copy()
+        self._upper = self.collision.model.jnt_range[self.collision.arm_qadr, 1].copy()
+        self._lower_tol, self._upper_tol = self._lower - 1e-9, self._upper + 1e-9
+        self._model = self.collision.model
+        self._fast_model = self._fast.model
+        self._mj_collision = self.collision._mujoco.mj_collision
+        self.checks = 0
+
+    @property
+    def scene(self) -> SceneSpec:
+        """The scene the checker models."""
+        return self.collision.scene
+
+    def _slack(self, contact: Any, n: int) -> NDArray[np.float64]:
+        """Each contact's distance minus its margin (negative: too close)."""
+        dist = contact.dist[:n]
+        if self.self_margin_m == self.margin_m:
+            return np.asarray(dist - self.margin_m)
+        geom = contact.geom[:n]
+        moving = self.collision.geom_moving
+        own = moving[geom[:, 0]] & moving[geom[:, 1]]
+        return np.asarray(dist - np.where(own, self.self_margin_m, self.margin_m))
+
+    def _worst_contact(self) -> tuple[float, int, bool]:
+        """Smallest distance (capped), the index of the contact closest to its margin (-1: none), and the verdict."""
+        d = self.collision.data
+        self._mj_collision(self._model, d)
+        n = d.ncon
+        if n == 0:
+            return self.report_distance_m, -1, True
+        slack = self._slack(d.contact, n)
+        i = int(np.argmin(slack))
+        return min(float(d.contact.dist[:n].min()), self.report_distance_m), i, bool(slack[i] >= 0.0)
+
+    def _within_limits(self, q: NDArray[np.float64]) -> bool:
+        # False for NaN too (comparisons with NaN are False).
+        return bool(((q >= self._lower_tol) & (q <= self._upper_tol)).all())
+
+    def distance(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> float:
+        """Smallest relevant distance (capped at the report distance); NaN for a non-finite input."""
+        q = arm_vector(q_arm_rad)
+        if not (np.all(np.isfinite(q)) and math.isfinite(jaw_open_fraction)):
+            return math.nan
+        self.checks += 1
+        self.collision.set_configuration(q, jaw_open_fraction)
+        return self._worst_contact()[0]
+
+    def is_valid(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> bool:
+        """Fast verdict (the planner's validity checker): finite, within limits, clear by the margin."""
+        q = q_arm_rad if isinstance(q_arm_rad, np.ndarray) and q_arm_rad.shape == (6,) else arm_vector(q_arm_rad)
+        if not (self._within_limits(q) and math.isfinite(jaw_open_fraction)):
+            return False
+        self.checks += 1
+        d = self._fast_data
+        self._fast.set_configuration(q, jaw_open_fraction)
+        self._mj_collision(self._fast_model, d)
+        n = d.ncon
+        return n == 0 or float(self._slack(d.contact, n).min()) >= 0.0
+
+    def check(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> CollisionReport:
+        """Full verdict with the closest pair and the reason for a rejection."""
+        q = arm_vector(q_arm_rad)
+        if not (np.all(np.isfinite(q)) and math.isfinite(jaw_open_fraction)):
+            return CollisionReport(False, math.nan, None, f"non-finite joints {q.tolist()}")
+        if not self._within_limits(q):
+            names = [n for n, v, lo, hi in zip(ARM_JOINT_NAMES, q, self._lower, self._upper, strict=True)
+                     if not lo - 1e-9 <= v <= hi + 1e-9]
+            return CollisionReport(False, math.nan, None, f"outside the joint limits: {names}")
+        self.checks += 1
+        self.collision.set_configuration(q, jaw_open_fraction)
+        dist, i, ok = self._worst_contact()
+        if i < 0:
+            return CollisionReport(True, dist)
+        c = self.collision.data.contact
+        g1, g2 = int(c.geom[i][0]), int(c.geom[i][1])
+        pair = self.collision.pair_name(g1, g2)
+        if not ok:
+            gap = float(c.dist[i])
+            margin = self.self_margin_m if self.collision.is_self_pair(g1, g2) else self.margin_m
+            what = "penetrates" if gap < 0 else "is too close to"
+            return CollisionReport(False, dist, pair, f"{pair[0]} {what} {pair[1]} ({gap * 1000:.1f} mm, "
+                                                      f"margin {margin * 1000:.0f} mm)")
+        return CollisionReport(True, dist, pair)
+
+    def check_segment(self, q_from: ArrayLike, q_to: ArrayLike, jaw_open_fraction: float,
+                      max_step_rad: float = 0.01) -> CollisionReport:
+        """Check a straight joint-space segment densely (steps of at most ``max_step_rad`` per joint)."""
+        a, b = arm_vector(q_from, "q_from"), arm_vector(q_to, "q_to")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            return CollisionReport(False, math.nan, None, "non-finite joints")
+        n = max(1, math.ceil(float(np.max(np.abs(b - a))) / max_step_rad))
+        worst = CollisionReport(True, self.report_distance_m)
+        for k in range(1, n + 1):
+            report = self.check(a + (b - a) * (k / n), jaw_open_fraction)
+            if not report.ok:
+                return report
+            if report.min_distance_m < worst.min_distance_m:
+                worst = report
+        return worst
+
+    def hand_pose(self) -> Pose:
+        """``body_T_hand`` of the configuration checked last."""
+        return self.collision.hand_pose()
+
+    def hand_rt(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``body_T_hand`` of the configuration checked last, as (rotation, position) arrays."""
+        return self.collision.hand_rt()
+
+    def set_object_pose(self, name: str, body_T_object: Pose) -> None:
+        """Move an object (body frame)."""
+        self.collision.set_object_pose(name, body_T_object)
+        self._fast.set_object_pose(name, body_T_object)
+
+    def set_excluded_objects(self, names: Iterable[str]) -> None:
+        """Objects the arm may touch (grasp target, held object)."""
+        names = tuple(names)
+        self.collision.set_excluded_objects(names)
+        self._fast.set_excluded_objects(names)
+
+    @property
+    def excluded_objects(self) -> frozenset[str]:
+        """Objects the arm may touch."""
+        return self.collision.excluded_objects
+
+
+__all__ = [
+    "PROXY_SUFFIX",
+    "SELF_ONLY_GEOMS",
+    "CollisionChecker",
+    "CollisionModel",
+    "CollisionReport",
+    "arm_vector",
+]

@@ -1,0 +1,575 @@
+"""Collision-aware differential inverse kinematics of the Spot arm (mink + daqp), one step per safety tick.
+
+Each :meth:`CollisionAwareIK.step` solves one quadratic program for the joint displacement ``dq`` that moves
+the ``hand`` site towards a target pose, subject to the joint position limits, per-joint speed and acceleration
+limits, and collision avoidance against every relevant pair of its own :class:`CollisionModel` (built from the
+scene, so it works beside a real robot fed with measured joints).
+
+Why our own collision limit: mink 1.3's ``CollisionAvoidanceLimit`` bounds the approach of a pair by
+``gain * (d - d_min) / dt``, but the QP variable is the displacement ``dq`` (``v = dq / dt``), so at 100 Hz the
+bound is 100 times too loose: a pair may close far more than its gap in one step, and only once it is inside
+``d_min`` does the bound become 0. Measured in ``tests/test_ik.py``. :class:`CollisionLimit` bounds the
+displacement, ``-d'(q) dq <= gain * (d - d_min)``, so the gap above the margin shrinks by at most ``gain`` per
+step whatever the rate; it also keeps every contact MuJoCo reports (several per box pair, plus the capsule-end
+sphere proxies, so flat contacts do not rock and sink in), uses separate margins for the arm's own links, and
+never moves the jaw.
+
+Tracking modes (``ArmCommand.track_orientation``): "position" (orientation free, posture-regularised),
+"position_roll" (position and the roll about the hand's x axis; pitch and yaw are a soft preference, as the
+paper controls position and roll), "full" (the whole pose). Unreachable targets converge to the closest
+reachable pose (least squares, no oscillation); Levenberg-Marquardt damping and the speed limits make motion
+slow down near singularities instead of jumping.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from camteleop.config import SafetyConfig
+from camteleop.errors import DependencyError, InvalidInputError
+from camteleop.geometry import Pose, rotation_angle_rad
+from camteleop.robots.base import ARM_LOWER_RAD, ARM_UPPER_RAD, JAW_OPEN_RAD, NUM_ARM_JOINTS
+from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec
+from camteleop.robots.sim import READY_Q_RAD
+from camteleop.robots.spot_model import WORLD_T_BODY
+from camteleop.safety.collision import CollisionModel, arm_vector
+
+log = logging.getLogger(__name__)
+
+#: A pose as (rotation 3x3, position 3) arrays: the per-tick path avoids building validated :class:`Pose` objects.
+RT = tuple[NDArray[np.float64], NDArray[np.float64]]
+TRACKING_MODES = ("position", "position_roll", "full")
+
+
+def _import_mink() -> Any:
+    try:
+        import mink
+    except ImportError as exc:
+        raise DependencyError(f"mink is not available ({exc}); install it with: pip install 'camteleop[sim]'") \
+            from exc
+    return mink
+
+
+@dataclass(frozen=True, eq=False)
+class IKStep:
+    """One differential IK step.
+
+    Attributes:
+        q_arm_rad: New joint targets (sh0 ... wr1), radians.
+        dq_arm_rad: The step taken, radians.
+        min_distance_m: Smallest distance among the constrained pairs at the start configuration (capped at
+            the detection distance), metres.
+        closest: Geom names of that pair, or None.
+        constrained_pairs: Contacts that entered the QP as collision constraints.
+        solved: False when no step satisfied the constraints (``dq`` is zero: hold).
+        accel_relaxed: The acceleration limit was dropped to stay collision-free (emergency braking).
+    """
+
+    q_arm_rad: NDArray[np.float64]
+    dq_arm_rad: NDArray[np.float64]
+    min_distance_m: float
+    closest: tuple[str, str] | None
+    constrained_pairs: int
+    solved: bool
+    accel_relaxed: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class IKSolution:
+    """Result of iterating the IK to convergence (:meth:`CollisionAwareIK.solve`).
+
+    Attributes:
+        q_arm_rad: Final joints.
+        converged: Both tolerances met for the tracked components.
+        position_error_m: Remaining position error, metres.
+        rotation_error_rad: Remaining error of the tracked orientation (roll only in "position_roll";
+            0 in "position"), radians.
+        iterations: Steps used.
+        min_distance_m: Smallest constrained distance at the end (capped at the detection distance).
+    """
+
+    q_arm_rad: NDArray[np.float64]
+    converged: bool
+    position_error_m: float
+    rotation_error_rad: float
+    iterations: int
+    min_distance_m: float
+
+
+def _other_wrist_branch(q: NDArray[np.float64], lower: NDArray[np.float64],
+                        upper: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The same hand orientation on the wrist's other branch: (el1, wr0, wr1) -> (el1 + pi, -wr0, wr1 + pi)."""
+    out = q.copy()
+    out[3] = (q[3] + 2.0 * math.pi) % (2.0 * math.pi) - math.pi
+    out[4] = -q[4]
+    out[5] = (q[5] + 2.0 * math.pi) % (2.0 * math.pi) - math.pi
+    return np.clip(out, lower, upper)
+
+
+def tracking_error(body_T_hand: Pose, body_T_target: Pose, mode: str) -> tuple[float, float]:
+    """Position error (m) and the error of the orientation components ``mode`` tracks (rad).
+
+    "position_roll" compares the roll about the hand's x axis: the angle between the hand's and the target's
+    y axes seen along the hand's x axis.
+    """
+    e_p = float(np.linalg.norm(body_T_target.translation - body_T_hand.translation))
+    if mode == "position":
+        return e_p, 0.0
+    if mode == "full":
+        return e_p, rotation_angle_rad(body_T_hand.rotation, body_T_target.rotation)
+    r_hand, r_target = body_T_hand.rotation, body_T_target.rotation
+    y_target_in_hand = r_hand.T @ r_target[:, 1]
+    return e_p, abs(math.atan2(y_target_in_hand[2], y_target_in_hand[1]))
+
+
+class CollisionLimit:
+    """Collision avoidance as displacement bounds ``-d'(q) dq <= gain * (d - d_min)`` (see the module docstring).
+
+    A mink :class:`~mink.Limit` (registered as a virtual subclass, so mink stays a lazy import). Call
+    :meth:`prepare` after the configuration is updated; the QP then reuses its rows.
+
+    Args:
+        collision: The IK's collision model (its contact distance is the detection distance).
+        margin_m: ``d_min`` for arm and gripper against everything else.
+        self_margin_m: ``d_min`` between the arm's own links.
+        gain: Share of the gap above ``d_min`` one step may close, in (0, 1].
+        max_lag_offset_m: Cap of the tracking-lag correction per pair, metres.
+        max_push_m: Inside its margin, a pair must move apart by at most this per step, metres.
+    """
+
+    def __init__(self, collision: CollisionModel, margin_m: float, self_margin_m: float, gain: float,
+                 max_lag_offset_m: float = 0.03, max_push_m: float = 0.002) -> None:
+        if not 0.0 < gain <= 1.0:
+            raise InvalidInputError(f"collision gain must be in (0, 1], got {gain}")
+        self.collision = collision
+        self.margin_m = float(margin_m)
+        self.self_margin_m = float(self_margin_m)
+        self.gain = float(gain)
+        self.max_lag_offset_m = float(max_lag_offset_m)
+        self.max_push_m = float(max_push_m)
+        self._nv = int(collision.model.nv)
+        self._jac = np.zeros((3, self._nv))
+        self._jaw_dof = collision.jaw_dofadr
+        self._mujoco = collision._mujoco
+        #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
+        self.push = True
+        #: Per geom pair, the distance at the measured joints (None: no measurement). Where the measured arm
+        #: is closer than the command (servos lag and cut corners), the difference is added to that pair's
+        #: margin, so that the arm itself, not only its command, keeps the margin.
+        self.measured_minima: dict[int, float] | None = None
+        self.lag_offsets: dict[int, float] = {}
+        self._measured_above = math.inf
+        self._ngeom = int(collision.model.ngeom)
+        self.min_distance_m = math.inf
+        self.closest: tuple[str, str] | None = None
+        #: Smallest ``d - d_min`` (lag offsets included) over the command's and the measured pairs, metres.
+        self.clearance_above_margin_m = math.inf
+        self._G = np.zeros((0, self._nv))
+        self._gap = np.zeros(0)
+
+    @property
+    def rows(self) -> int:
+        """Constraint rows of the last :meth:`prepare`."""
+        return int(self._gap.shape[0])
+
+    def _contacts(self, data: Any) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], Any]:
+        """Collide ``data``; return the contacts within the detection distance: pair keys, distances, margins, mask."""
+        col = self.collision
+        n = col.collide(data)
+        if n == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), None
+        geoms = data.contact.geom[:n]
+        dist = data.contact.dist[:n].copy()
+        keep = dist < col.contact_distance_m
+        g = geoms[keep]
+        lo, hi = np.minimum(g[:, 0], g[:, 1]), np.maximum(g[:, 0], g[:, 1])
+        both = col.geom_moving[g[:, 0]] & col.geom_moving[g[:, 1]]
+        return (lo * self._ngeom + hi, dist[keep], np.where(both, self.self_margin_m, self.margin_m), keep)
+
+    @staticmethod
+    def _pair_minima(keys: NDArray[np.int64], dist: NDArray[np.float64]) -> dict[int, float]:
+        out: dict[int, float] = {}
+        for key, d in zip(keys.tolist(), dist.tolist(), strict=True):
+            if d < out.get(key, math.inf):
+                out[key] = d
+        return out
+
+    def measure(self, data: Any) -> None:
+        """Record the per-pair distances of the measured arm (``data`` holds the measured joints' kinematics)."""
+        keys, dist, margins, _ = self._contacts(data)
+        self.measured_minima = self._pair_minima(keys, dist)
+        self._measured_above = float(np.min(dist - margins)) if len(dist) else math.inf
+
+    def prepare(self, data: Any) -> None:
+        """Collide ``data`` (kinematics current) and build one row per contact closer than the detection distance."""
+        col = self.collision
+        model = col.model
+        keys, dist, margins, keep = self._contacts(data)
+        measured = self.measured_minima
+        above = self._measured_above if measured is not None else math.inf
+        self.min_distance_m, self.closest = col.contact_distance_m, None
+        self.lag_offsets = {}
+        n = len(dist)
+        if n == 0:
+            self._G, self._gap = np.zeros((0, self._nv)), np.zeros(0)
+            self.clearance_above_margin_m = above
+            return
+        if measured:
+            command = self._pair_minima(keys, dist)
+            self.lag_offsets = {key: min(d - measured[key], self.max_lag_offset_m)
+                                for key, d in command.items() if key in measured and measured[key] < d}
+        if self.lag_offsets:
+            margins = margins + np.array([self.lag_offsets.get(k, 0.0) for k in keys.tolist()])
+        gap = dist - margins
+        contacts = data.contact
+        ncon = len(keep)
+        geoms = contacts.geom[:ncon][keep].tolist()
+        pos, normal = contacts.pos[:ncon][keep], contacts.frame[:ncon, :3][keep]
+        G = np.zeros((n, self._nv))
+        jac = self._jac
+        mj_jac = self._mujoco.mj_jac
+        static, bodies = col.body_static, col.geom_body
+        for i in range(n):
+            g1, g2 = geoms[i]
+            nrm = normal[i]
+            half = 0.5 * dist[i] * nrm
+            # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2.
+            if not static[g2]:
+                mj_jac(model, data, jac, None, pos[i] + half, int(bodies[g2]))
+                G[i] -= nrm @ jac
+            if not static[g1]:
+                mj_jac(model, data, jac, None, pos[i] - half, int(bodies[g1]))
+                G[i] += nrm @ jac
+        G[:, self._jaw_dof] = 0.0  # the jaw is not an IK variable
+        self._G, self._gap = G, gap
+        i_min = int(np.argmin(dist))
+        self.min_distance_m = float(dist[i_min])
+        self.closest = col.pair_name(*geoms[i_min])
+        self.clearance_above_margin_m = min(above, float(gap.min()))
+
+    def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
+        """The prepared rows (``dt`` unused: the bounds are displacements, whatever the rate)."""
+        del configuration, dt
+        mink = _import_mink()
+        if self.rows == 0:
+            return mink.Constraint()
+        h = self.gain * self._gap
+        # Inside the margin the bound turns negative: move apart by a share of the deficit (at most max_push_m
+        # per step), unless pushing is off (the retry when the pushes conflict).
+        h = np.maximum(h, -self.max_push_m) if self.push else np.maximum(h, 0.0)
+        return mink.Constraint(G=self._G, h=h)
+
+
+class SpeedLimit:
+    """Per-joint speed limits as displacement bounds ``|dq| <= scale * v_max * dt`` (jaw frozen).
+
+    Args:
+        nv: Degrees of freedom of the IK model.
+        dofs: The arm joints' dof indices.
+        speed_rad_s: Limits per arm joint, rad/s.
+    """
+
+    def __init__(self, nv: int, dofs: NDArray[np.int64], speed_rad_s: ArrayLike) -> None:
+        self._select = np.zeros((len(dofs), nv))
+        self._select[np.arange(len(dofs)), dofs] = 1.0
+        self._G = np.vstack([self._select, -self._select])
+        self.speed_rad_s = np.asarray(speed_rad_s, dtype=np.float64)
+        #: Share of the speed limits allowed now (the IK slows down near obstacles).
+        self.scale = 1.0
+
+    def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
+        """Symmetric box."""
+        mink = _import_mink()
+        band = self.scale * self.speed_rad_s * dt
+        return mink.Constraint(G=self._G, h=np.concatenate([band, band]))
+
+
+class AccelerationLimit:
+    """Bounds the change of the per-step displacement: ``|dq - dq_prev| <= a_max * dt**2`` on the arm joints.
+
+    Args:
+        nv: Degrees of freedom of the IK model.
+        dofs: The arm joints' dof indices.
+        accel_rad_s2: Limits per arm joint, rad/s^2.
+    """
+
+    def __init__(self, nv: int, dofs: NDArray[np.int64], accel_rad_s2: ArrayLike) -> None:
+        self._select = np.zeros((len(dofs), nv))
+        self._select[np.arange(len(dofs)), dofs] = 1.0
+        self._G = np.vstack([self._select, -self._select])
+        self.accel_rad_s2 = np.asarray(accel_rad_s2, dtype=np.float64)
+        self.dq_prev = np.zeros(len(dofs))
+
+    def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
+        """Box around the previous step."""
+        mink = _import_mink()
+        band = self.accel_rad_s2 * dt * dt
+        return mink.Constraint(G=self._G, h=np.concatenate([self.dq_prev + band, band - self.dq_prev]))
+
+
+def _register_limits() -> None:
+    mink = _import_mink()
+    mink.Limit.register(CollisionLimit)
+    mink.Limit.register(AccelerationLimit)
+    mink.Limit.register(SpeedLimit)
+
+
+class CollisionAwareIK:
+    """Differential IK of the Spot hand with collision avoidance, on its own model of the robot and scene.
+
+    Args:
+        scene: A registered scene name or a :class:`SceneSpec` (the same as the simulation's).
+        config: Safety settings (rate, speed and acceleration limits, margins, weights).
+
+    Raises:
+        DependencyError: mink, qpsolvers/daqp or MuJoCo are missing.
+    """
+
+    def __init__(self, scene: str | SceneSpec = DEFAULT_SCENE, config: SafetyConfig | None = None) -> None:
+        mink = _import_mink()
+        _register_limits()
+        try:
+            import qpsolvers
+        except ImportError as exc:
+            raise DependencyError(f"qpsolvers is not available ({exc}); install it with: "
+                                  "pip install 'qpsolvers[daqp]'") from exc
+        if "daqp" not in qpsolvers.available_solvers:
+            raise DependencyError("the daqp QP solver is not installed; install it with: pip install 'qpsolvers[daqp]'")
+        self._mink = mink
+        self.config = config if config is not None else SafetyConfig()
+        cfg = self.config
+        self.dt_s = 1.0 / cfg.rate_hz
+        self.collision = CollisionModel(scene, contact_distance_m=cfg.detection_distance_m, proxies=True)
+        col = self.collision
+        model = col.model
+        self.configuration = mink.Configuration(model)
+        self._q = self.configuration.data.qpos.copy()
+        self._measured_data = col._mujoco.MjData(model)
+        self.frame_task = mink.FrameTask("hand", "site", position_cost=cfg.position_cost, orientation_cost=0.0,
+                                         gain=1.0, lm_damping=1e-3)
+        self.posture_task = mink.PostureTask(model, cost=cfg.posture_cost)
+        self._posture_q = self._q.copy()
+        self._posture_q[col.arm_qadr] = READY_Q_RAD
+        self.collision_limit = CollisionLimit(col, cfg.collision_margin_m, cfg.self_collision_margin_m,
+                                              cfg.collision_gain)
+        self.accel_limit = AccelerationLimit(int(model.nv), col.arm_dofadr, cfg.joint_accel_limits_rad_s2)
+        self._position_limit = mink.ConfigurationLimit(model, gain=0.95)
+        self._speed_limit = SpeedLimit(int(model.nv), col.arm_dofadr, cfg.joint_speed_limits_rad_s)
+        #: Share of full speed of the last step (slower near obstacles, see :meth:`speed_scale`).
+        self.last_speed_scale = 1.0
+        self._se3, self._so3 = mink.SE3, mink.SO3
+        self._world_from_body = np.asarray(WORLD_T_BODY.translation, dtype=np.float64)
+        self.speed_limits_rad_s = np.asarray(cfg.joint_speed_limits_rad_s, dtype=np.float64)
+
+    # ---- helpers ---------------------------------------------------------------------------------------
+
+    def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
+        col = self.collision
+        self._q[col.arm_qadr] = q_arm
+        self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
+        self.configuration.update(self._q)
+
+    def hand_pose(self, q_arm_rad: ArrayLike, jaw_open_fraction: float = 0.0) -> Pose:
+        """Forward kinematics: ``body_T_hand`` for joint angles."""
+        rot, p = self.hand_rt(q_arm_rad, jaw_open_fraction)
+        return Pose(rot, p)
+
+    def hand_rt(self, q_arm_rad: ArrayLike, jaw_open_fraction: float = 0.0) -> RT:
+        """Forward kinematics as (rotation 3x3, position), body frame, without building a :class:`Pose`."""
+        self._load(arm_vector(q_arm_rad), jaw_open_fraction)
+        return self.collision.hand_rt(self.configuration.data)
+
+    def _set_target(self, target: Pose | RT, mode: str) -> None:
+        cfg = self.config
+        rot, p_body = (target.rotation, target.translation) if isinstance(target, Pose) else target
+        if mode == "position":
+            # Orientation free: the target keeps the current orientation so the SE(3) error is pure translation.
+            rot = self.configuration.data.site_xmat[self.collision.hand_site].reshape(3, 3)
+            self.frame_task.set_orientation_cost(0.0)
+        elif mode == "position_roll":
+            self.frame_task.set_orientation_cost([cfg.roll_cost, cfg.pitch_yaw_cost, cfg.pitch_yaw_cost])
+        elif mode == "full":
+            self.frame_task.set_orientation_cost(cfg.roll_cost)
+        else:
+            raise InvalidInputError(f"unknown tracking mode {mode!r}; choose one of {list(TRACKING_MODES)}")
+        self.frame_task.set_target(self._se3.from_rotation_and_translation(
+            self._so3.from_matrix(np.ascontiguousarray(rot)), p_body + self._world_from_body))
+
+    def _solve(self, limits: list[Any], dt: float) -> NDArray[np.float64] | None:
+        mink = self._mink
+        try:
+            v = mink.solve_ik(self.configuration, [self.frame_task, self.posture_task], dt, solver="daqp",
+                              damping=self.config.ik_damping, limits=limits)
+        except mink.NoSolutionFound:
+            return None
+        dq = np.asarray(v, dtype=np.float64) * dt
+        if not np.all(np.isfinite(dq)):
+            return None
+        return dq
+
+    def speed_scale(self, clearance_above_margin_m: float) -> float:
+        """Share of full speed allowed at this clearance above the margin.
+
+        ``slowdown_min_scale`` at the margin, rising linearly to 1 at ``slowdown_distance_m`` above it: servos lag
+        less behind a slow command, so the arm itself, not only its command, stays out of the margin while it
+        slides along an obstacle.
+        """
+        cfg = self.config
+        lo = cfg.slowdown_min_scale
+        if cfg.slowdown_distance_m <= 0.0:
+            return 1.0
+        return float(min(1.0, max(lo, lo + (1.0 - lo) * clearance_above_margin_m / cfg.slowdown_distance_m)))
+
+    # ---- API -------------------------------------------------------------------------------------------
+
+    def step(self, q_arm_rad: ArrayLike, jaw_open_fraction: float, body_T_target: Pose | RT,
+             mode: str = "position_roll", dq_prev_rad: ArrayLike | None = None, *,
+             q_measured_rad: ArrayLike | None = None, jaw_measured_fraction: float | None = None) -> IKStep:
+        """One IK step of ``1 / rate_hz`` from ``q_arm_rad`` towards ``body_T_target`` (body frame).
+
+        Args:
+            q_arm_rad: Start joints (the last command sent, or the measured joints after a resync).
+            jaw_open_fraction: Jaw opening used for the gripper's collision geometry.
+            body_T_target: Where the hand should go (already clamped to the workspace and rate-limited): a
+                :class:`Pose` or a (rotation 3x3, position) pair in the body frame.
+            mode: "position", "position_roll" or "full".
+            dq_prev_rad: The previous step (for the acceleration limit); None = at rest.
+            q_measured_rad: The robot's measured joints: pairs where the arm is closer than its command get
+                the difference as extra margin (servo lag); None = trust the command.
+            jaw_measured_fraction: The measured jaw opening (default ``jaw_open_fraction``).
+
+        Raises:
+            InvalidInputError: Non-finite joints, a bad mode.
+        """
+        q = arm_vector(q_arm_rad)
+        if not np.all(np.isfinite(q)):
+            raise InvalidInputError(f"IK start joints must be finite, got {q.tolist()}")
+        col = self.collision
+        lim = self.collision_limit
+        lim.measured_minima = None
+        if q_measured_rad is not None:
+            q_meas = arm_vector(q_measured_rad, "q_measured_rad")
+            if np.all(np.isfinite(q_meas)):
+                jaw = jaw_open_fraction if jaw_measured_fraction is None else jaw_measured_fraction
+                col.set_configuration(q_meas, jaw, self._measured_data)
+                lim.measure(self._measured_data)
+        self._load(q, jaw_open_fraction)
+        lim.prepare(self.configuration.data)
+        self._speed_limit.scale = self.last_speed_scale = self.speed_scale(lim.clearance_above_margin_m)
+        self._set_target(body_T_target, mode)
+        self._posture_q[col.jaw_qadr] = self._q[col.jaw_qadr]
+        self.posture_task.set_target(self._posture_q)
+        self.accel_limit.dq_prev = (np.zeros(NUM_ARM_JOINTS) if dq_prev_rad is None
+                                    else np.asarray(dq_prev_rad, dtype=np.float64).reshape(NUM_ARM_JOINTS))
+        base = [self._position_limit, self._speed_limit, lim]
+        relaxed = False
+        lim.push = True
+        dq = self._solve([*base, self.accel_limit], self.dt_s)
+        if dq is None:  # emergency: brake harder than the acceleration limit, then stop pushing apart
+            relaxed = True
+            dq = self._solve(base, self.dt_s)
+            if dq is None:
+                lim.push = False
+                dq = self._solve(base, self.dt_s)
+        if dq is None:
+            log.debug("IK: no feasible step (closest %s at %.4f m)", lim.closest, lim.min_distance_m)
+            zero = np.zeros(NUM_ARM_JOINTS)
+            return IKStep(q.copy(), zero, lim.min_distance_m, lim.closest, lim.rows, False, relaxed)
+        dq_arm = dq[col.arm_dofadr]
+        return IKStep(q + dq_arm, dq_arm, lim.min_distance_m, lim.closest, lim.rows, True, relaxed)
+
+    def solve(self, body_T_target: Pose, q_init_rad: ArrayLike, jaw_open_fraction: float = 0.0,
+              mode: str = "full", *, max_iterations: int = 400, tol_m: float = 1e-3, tol_rad: float = 0.01,
+              step_scale: float = 10.0, avoid_collisions: bool = True) -> IKSolution:
+        """Iterate the IK to convergence (goals of planned moves, tests); speed limits scaled by ``step_scale``.
+
+        Args:
+            body_T_target: Goal hand pose (body frame).
+            q_init_rad: Seed joints.
+            jaw_open_fraction: Jaw opening for the gripper geometry.
+            mode: Tracking mode.
+            max_iterations: Iteration cap.
+            tol_m: Position tolerance.
+            tol_rad: Tolerance of the tracked orientation.
+            step_scale: Larger steps than one tick allows (the iterations are not executed motion).
+            avoid_collisions: Keep the collision constraints (False: kinematics only; check the result!).
+
+        The wrist (el1 roll, wr0 pitch, wr1 roll) reaches every orientation twice, (a, b, c) and
+        (a + pi, -b, c + pi); a descent that a joint limit stops on one branch (wr1 at its limit is the usual
+        case) restarts on the other, then from the ready pose. The best result wins.
+        """
+        q0 = arm_vector(q_init_rad, "q_init_rad").copy()
+        if not np.all(np.isfinite(q0)):
+            raise InvalidInputError(f"IK seed must be finite, got {q0.tolist()}")
+        best: IKSolution | None = None
+        seeds = [q0, None, np.asarray(READY_Q_RAD, dtype=np.float64)]
+        for seed in seeds:
+            if seed is None:  # the other wrist branch of the first result
+                assert best is not None
+                seed = _other_wrist_branch(np.asarray(best.q_arm_rad), ARM_LOWER_RAD, ARM_UPPER_RAD)
+            sol = self._descend(body_T_target, seed.copy(), jaw_open_fraction, mode, max_iterations, tol_m, tol_rad,
+                                step_scale, avoid_collisions)
+            if sol.converged:
+                return sol
+            if best is None or sol.position_error_m + 0.1 * sol.rotation_error_rad < \
+                    best.position_error_m + 0.1 * best.rotation_error_rad:
+                best = sol
+        assert best is not None
+        return best
+
+    def _descend(self, body_T_target: Pose, q: NDArray[np.float64], jaw_open_fraction: float, mode: str,
+                 max_iterations: int, tol_m: float, tol_rad: float, step_scale: float,
+                 avoid_collisions: bool) -> IKSolution:
+        col = self.collision
+        dt = self.dt_s * step_scale
+        err_p = err_r = math.inf
+        it = 0
+        self.collision_limit.min_distance_m = col.contact_distance_m
+        self.collision_limit.measured_minima = None
+        self.collision_limit.push = True
+        self._speed_limit.scale = 1.0
+        for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
+            self._load(q, jaw_open_fraction)
+            err_p, err_r = tracking_error(col.hand_pose(self.configuration.data), body_T_target, mode)
+            if err_p < tol_m and err_r < tol_rad:
+                break
+            self._set_target(body_T_target, mode)
+            self._posture_q[col.jaw_qadr] = self._q[col.jaw_qadr]
+            self.posture_task.set_target(self._posture_q)
+            limits: list[Any] = [self._position_limit, self._speed_limit]
+            if avoid_collisions:
+                self.collision_limit.prepare(self.configuration.data)
+                limits.append(self.collision_limit)
+            dq = self._solve(limits, dt)
+            if dq is None or float(np.max(np.abs(dq))) < 1e-7:
+                break
+            q = q + dq[col.arm_dofadr]
+        q.setflags(write=False)
+        return IKSolution(q, bool(err_p < tol_m and err_r < tol_rad), err_p, err_r, it,
+                          self.collision_limit.min_distance_m)
+
+    def set_object_pose(self, name: str, body_T_object: Pose) -> None:
+        """Move an object in the IK's model (body frame)."""
+        self.collision.set_object_pose(name, body_T_object)
+
+    def set_excluded_objects(self, names: tuple[str, ...]) -> None:
+        """Objects the arm may touch (grasp target, held object)."""
+        self.collision.set_excluded_objects(names)
+
+
+__all__ = [
+    "RT",
+    "TRACKING_MODES",
+    "AccelerationLimit",
+    "CollisionAwareIK",
+    "CollisionLimit",
+    "IKSolution",
+    "IKStep",
+    "tracking_error",
+]

@@ -1,0 +1,193 @@
+"""The collision model and the command checker: real MuJoCo geometry, distances checked independently."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from camteleop.errors import InvalidInputError
+from camteleop.geometry import Pose
+from camteleop.robots import scenes, spot_model
+from camteleop.robots.base import ARM_LOWER_RAD, ARM_UPPER_RAD, STOW_Q_RAD
+from camteleop.robots.sim import READY_Q_RAD
+
+mujoco = pytest.importorskip("mujoco")
+from camteleop.safety.collision import CollisionChecker, CollisionModel  # noqa: E402
+
+#: Upside down above the table: the closed jaw is 3 cm above the top, the open jaw swings into it.
+UPSIDE_DOWN_OVER_TABLE_Q = (-0.956, -0.578, 2.125, 2.182, 1.553, 0.019)
+#: The arm folded so that the palm sinks into the shoulder housing (the physics does not see this).
+FOLDED_Q = (1.59, -1.07, 3.07, -0.45, 1.79, -0.49)
+
+
+@pytest.fixture(scope="module")
+def checker() -> CollisionChecker:
+    return CollisionChecker("tabletop", margin_m=0.01, report_distance_m=0.05)
+
+
+@pytest.fixture()
+def clean(checker: CollisionChecker) -> CollisionChecker:
+    checker.set_excluded_objects(())
+    for o in checker.scene.objects:
+        checker.set_object_pose(o.name, Pose(translation=np.subtract(o.pos_m, (0, 0, spot_model.BODY_HEIGHT_M))))
+    return checker
+
+
+def _random_q(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    return [rng.uniform(ARM_LOWER_RAD, ARM_UPPER_RAD) for _ in range(n)]
+
+
+def test_contact_distances_match_mj_geom_distance(clean: CollisionChecker) -> None:
+    """Every reported contact's distance is MuJoCo's own geom distance for that pair."""
+    col = clean.collision
+    fromto = np.zeros(6)
+    checked = 0
+    for q in _random_q(np.random.default_rng(0), 60):
+        col.set_configuration(q, 0.3)
+        n = col.collide()
+        for i in range(n):
+            g1, g2 = (int(g) for g in col.data.contact.geom[i])
+            d = mujoco.mj_geomDistance(col.model, col.data, g1, g2, 1.0, fromto)
+            pair_min = min(float(col.data.contact.dist[k]) for k in range(n)
+                           if {int(x) for x in col.data.contact.geom[k]} == {g1, g2})
+            assert pair_min == pytest.approx(d, abs=1e-3)
+            checked += 1
+    assert checked > 100
+
+
+def test_checker_agrees_with_the_physics_model(clean: CollisionChecker) -> None:
+    """The checker's clearance equals the simulation model's distances over every relevant pair."""
+    model = scenes.build_model("tabletop", camera_width=16, camera_height=16)
+    data = mujoco.MjData(model)
+    moving = [model.geom(n).id for g in ("arm", "gripper") for n in spot_model.geom_names(model, g)
+              if n != "arm_sh0_housing"]
+    static = [model.geom(n).id for g in ("body", "legs", "environment", "objects")
+              for n in spot_model.geom_names(model, g)]
+    arm_q = [model.jnt_qposadr[model.joint(n).id] for n in ("sh0", "sh1", "el0", "el1", "wr0", "wr1")]
+    fromto = np.zeros(6)
+    rng = np.random.default_rng(1)
+    compared = 0
+    for q in _random_q(rng, 40):
+        data.qpos[arm_q] = q
+        mujoco.mj_kinematics(model, data)
+        true = min(mujoco.mj_geomDistance(model, data, a, b, 0.05, fromto) for a in moving for b in static)
+        got = clean.distance(q, 0.0)
+        if true < 0.05:  # the self pairs can only make the checker's figure smaller
+            assert got <= true + 1e-4
+            compared += 1
+    assert compared > 10
+
+
+def test_resting_objects_feet_and_shoulder_are_not_collisions(clean: CollisionChecker) -> None:
+    for q in (READY_Q_RAD, STOW_Q_RAD):
+        report = clean.check(q, 0.0)
+        assert report.ok, report
+    # Nothing but arm/gripper pairs is ever reported.
+    col = clean.collision
+    col.set_configuration(np.array(READY_Q_RAD), 0.0)
+    for i in range(col.collide()):
+        g1, g2 = (int(g) for g in col.data.contact.geom[i])
+        assert col.geom_moving[g1] or col.geom_moving[g2]
+
+
+def test_stow_gap_is_reported_as_self_pair(clean: CollisionChecker) -> None:
+    report = clean.check(STOW_Q_RAD, 0.0)
+    assert report.closest == ("arm_upper", "arm_forearm")
+    assert report.min_distance_m == pytest.approx(0.0157, abs=5e-4)
+
+
+def test_self_collision_is_rejected_though_the_physics_ignores_it(clean: CollisionChecker) -> None:
+    report = clean.check(FOLDED_Q, 0.0)
+    assert not report.ok and report.min_distance_m < -0.02
+    assert set(report.closest or ()) == {"arm_sh0_housing", "gripper_palm"}
+    model = scenes.build_model("tabletop", camera_width=16, camera_height=16)
+    data = mujoco.MjData(model)
+    data.qpos[:6] = FOLDED_Q
+    mujoco.mj_forward(model, data)
+    names = {(model.geom(int(c.geom1)).name, model.geom(int(c.geom2)).name) for c in data.contact}
+    assert not any({"arm_sh0_housing", "gripper_palm"} == set(n) for n in names)
+
+
+def test_open_jaw_collision_is_seen(clean: CollisionChecker) -> None:
+    closed = clean.check(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)
+    opened = clean.check(UPSIDE_DOWN_OVER_TABLE_Q, 1.0)
+    assert closed.ok and closed.min_distance_m > 0.02
+    assert not opened.ok and opened.min_distance_m < 0
+    assert opened.closest == ("gripper_jaw", "env_table_top")
+    assert "penetrates" in opened.reason
+
+
+def test_excluded_object_may_be_touched_and_moved_objects_count(clean: CollisionChecker) -> None:
+    q = np.array(READY_Q_RAD)
+    clean.collision.set_configuration(q, 0.0)
+    hand = clean.hand_pose()
+    # Put the cup where the hand is: a collision.
+    clean.set_object_pose("cup", Pose(translation=hand.translation - (0.0, 0.0, 0.05)))
+    report = clean.check(q, 0.0)
+    assert not report.ok and "obj_cup" in (report.closest or ())
+    clean.set_excluded_objects(["cup"])
+    assert clean.excluded_objects == frozenset({"cup"})
+    assert clean.check(q, 0.0).ok
+    assert clean.is_valid(q, 0.0)
+    with pytest.raises(InvalidInputError, match="objects"):
+        clean.set_excluded_objects(["no_such_thing"])
+
+
+def test_is_valid_agrees_with_check(clean: CollisionChecker) -> None:
+    qs = _random_q(np.random.default_rng(2), 400)
+    fast = [clean.is_valid(q, 0.5) for q in qs]
+    full = [clean.check(q, 0.5).ok for q in qs]
+    assert fast == full
+    assert 0.2 < np.mean(fast) < 0.95  # both kinds occur
+
+
+def test_bad_configurations_are_rejected_with_a_reason(clean: CollisionChecker) -> None:
+    nan = clean.check([math.nan, 0, 0, 0, 0, 0], 0.0)
+    assert not nan.ok and "non-finite" in nan.reason and math.isnan(nan.min_distance_m)
+    assert not clean.is_valid(np.array([math.inf, 0, 0, 0, 0, 0]), 0.0)
+    assert not clean.check(READY_Q_RAD, math.nan).ok
+    limits = clean.check([0.0, 1.0, 1.0, 0.0, 0.0, 0.0], 0.0)  # sh1 above its 0.52 rad limit
+    assert not limits.ok and "sh1" in limits.reason
+    with pytest.raises(InvalidInputError, match="6 joint"):
+        clean.check([0.0, 1.0], 0.0)
+    with pytest.raises(InvalidInputError):
+        clean.check("abc", 0.0)
+
+
+def test_segment_check_finds_a_collision_between_free_ends(clean: CollisionChecker) -> None:
+    """Swinging sh0 with the arm raised passes the hand through the post; both ends are free."""
+    a = np.array([1.1, -1.83, 2.2, 0.0, -0.74, 0.0])
+    b = np.array([1.5, -1.83, 2.2, 0.0, -0.74, 0.0])
+    assert clean.check(a, 0.0).ok and clean.check(b, 0.0).ok
+    seg = clean.check_segment(a, b, 0.0, max_step_rad=0.01)
+    assert not seg.ok
+    assert "env_post" in (seg.closest or ())
+    assert clean.check_segment(a, a, 0.0).ok
+    assert not clean.check_segment(a, [math.nan] * 6, 0.0).ok
+
+
+def test_model_construction_errors() -> None:
+    with pytest.raises(InvalidInputError):
+        CollisionModel("tabletop", contact_distance_m=0.0)
+    with pytest.raises(InvalidInputError):
+        CollisionChecker("tabletop", margin_m=0.1, report_distance_m=0.05)
+    from camteleop.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown scene"):
+        CollisionModel("no_such_scene")
+
+
+def test_proxies_sit_at_capsule_ends() -> None:
+    col = CollisionModel("empty", contact_distance_m=0.06, proxies=True)
+    model = col.model
+    upper = model.geom("arm_upper").id
+    ends = [model.geom(f"arm_upper_proxy_{e}").id for e in ("a", "b")]
+    col.set_configuration(np.array(READY_Q_RAD), 0.0)
+    half = model.geom_size[upper][1]
+    centre = col.data.geom_xpos[upper]
+    for g in ends:
+        assert model.geom_size[g][0] == pytest.approx(model.geom_size[upper][0])
+        assert np.linalg.norm(col.data.geom_xpos[g] - centre) == pytest.approx(half, abs=1e-9)
+    assert col.pair_name(ends[0], model.geom("body_box").id) == ("arm_upper", "body_box")
