@@ -277,6 +277,9 @@ class ControlConfig(_Section):
                                                 doc="absolute: body position of the marker origin (Spot shoulder)")
     nominal_rpy_deg: tuple[float, float, float] = _opt((0.0, 0.0, 0.0),
                                                        doc="nominal gripper roll, pitch (+ = down), yaw in body")
+    track_orientation: str = _opt("position_roll", choices=("position", "position_roll", "full"),
+                                  doc="what of the target orientation the IK tracks: position_roll is the paper's "
+                                      "(pitch and yaw only preferred); full holds the nominal pointing direction")
     roll_gain: float = _opt(1.0, min=0.0, max=3.0, doc="operator roll multiplier (0 ignores the roll)")
     roll_limit_deg: float = _opt(180.0, min=0.0, max=180.0, doc="commanded roll clipped to +-this")
     select_hold_s: float = _opt(0.5, min=0.0, max=10.0, doc="hold ONE (manual) / TWO (semi) this long to switch")
@@ -363,6 +366,7 @@ class SafetyConfig(_Section):
     reengage_stable_ticks: int = _opt(10, min=1, max=10000, doc="re-engage after this many fresh, steady commands")
     reengage_jump_m: float = _opt(0.05, min=0.001, max=2.0, doc="re-engaging: a target jump above this restarts")
     reengage_speed_m_s: float = _opt(0.25, min=0.01, max=2.0, doc="re-engaging: hand speed until on target")
+    reengage_ramp_s: float = _opt(1.0, min=0.0, max=30.0, doc="re-engaging: seconds to ramp up to the full speed")
     reengage_plan_distance_m: float = _opt(0.3, min=0.0, max=5.0, doc="re-engaging further away: planned move")
     max_linear_speed_m_s: float = _opt(0.5, min=0.01, max=2.0, doc="hand linear speed limit")
     max_angular_speed_rad_s: float = _opt(1.5, min=0.05, max=10.0, doc="hand angular speed limit")

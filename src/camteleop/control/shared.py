@@ -441,7 +441,8 @@ class SharedController:
         if gripper is not None:
             self._last_gripper = gripper
         reason = f"{self._mode.value}: follow wrist" + (" (assist)" if source is CommandSource.ASSIST else "")
-        return ArmCommand(t, target, gripper, source, self._mode, planned=self._catching_up, reason=reason)
+        return ArmCommand(t, target, gripper, source, self._mode, track_orientation=self.config.track_orientation,
+                          planned=self._catching_up, reason=reason)
 
 
 __all__ = ["ControlContext", "ControlEvent", "GraspRequest", "GraspStatus", "SharedController"]

@@ -7,8 +7,9 @@
 1. read the robot (a robot that does not answer: report, send nothing, retry next tick);
 2. staleness / deadman: no command, or one older than ``stale_after_s`` -> hold;
 3. re-engagement: after no target for longer than ``lost_after_s`` (and at start) the arm holds until
-   ``reengage_stable_ticks`` fresh, steady targets arrived, then converges at ``reengage_speed_m_s``, or with a
-   planned move when the target is further than ``reengage_plan_distance_m``;
+   ``reengage_stable_ticks`` fresh, steady targets arrived, then converges at ``reengage_speed_m_s`` (ramping up
+   to the full speed over ``reengage_ramp_s``, so a hand that keeps moving is caught up with), or with a planned
+   move when the target is further than ``reengage_plan_distance_m``;
 4. workspace clamp (reach sphere, floor and table heights, body keep-out box);
 5. speed limits: the IK reference moves at most ``max_linear_speed_m_s`` / ``max_angular_speed_rad_s`` per tick;
 6. collision-aware IK step (joint position, speed and acceleration limits, collision avoidance);
@@ -217,7 +218,7 @@ class _State:
     gripper: float = 0.0
     resync: bool = True
     engaged: bool = False
-    slow: bool = False
+    slow_since_s: float | None = None  # re-engaging since (speed ramps up from reengage_speed_m_s)
     last_target_s: float = -math.inf
     stable: int = 0
     last_target: Pose | None = None
@@ -457,7 +458,7 @@ class SafetyLayer:
                       "with a planned move" if far else "at limited speed")
             if far:
                 return self._start_plan(cmd, goal, now_s, reengage=True, flags=flags)
-            s.slow = True
+            s.slow_since_s = now_s
 
         if s.plan is not None:
             if cmd.planned and not s.plan.reengage and not _same_target(_rt(s.plan.goal), _rt(goal)):
@@ -526,9 +527,14 @@ class SafetyLayer:
         s = self._s
         assert s.q_cmd is not None and s.hand_cmd is not None
         mode = cmd.track_orientation
-        if s.slow and float(np.linalg.norm(goal.translation - s.hand_cmd[1])) < ON_TARGET_M:
-            s.slow = False
-        speed = (cfg.reengage_speed_m_s if s.slow else cfg.max_linear_speed_m_s) * self.ik.last_speed_scale
+        speed = cfg.max_linear_speed_m_s
+        if s.slow_since_s is not None:
+            ramp = (now_s - s.slow_since_s) / cfg.reengage_ramp_s if cfg.reengage_ramp_s > 0 else 1.0
+            if ramp >= 1.0 or float(np.linalg.norm(goal.translation - s.hand_cmd[1])) < ON_TARGET_M:
+                s.slow_since_s = None
+            else:
+                speed = cfg.reengage_speed_m_s + (cfg.max_linear_speed_m_s - cfg.reengage_speed_m_s) * max(0.0, ramp)
+        speed *= self.ik.last_speed_scale
         ref, limited = self._rate_limit(goal, mode, speed)
         flags["clamped_speed"] = limited
         gripper = s.gripper if cmd.gripper_open_fraction is None else cmd.gripper_open_fraction
@@ -609,7 +615,7 @@ class SafetyLayer:
         if (s.failed_goal is not None and now_s - s.failed_s < cfg.plan_retry_s
                 and _same_target(_rt(s.failed_goal), _rt(goal))):
             if reengage:
-                s.slow = True
+                s.slow_since_s = now_s
                 return self._follow(cmd, goal, now_s, flags)
             return self._hold(now_s, "planned move failed recently; waiting before replanning", planning_failed=True,
                               target=goal, **flags)
@@ -634,7 +640,7 @@ class SafetyLayer:
                 # Re-engaging: the collision-aware IK at the re-engagement speed is no lunge either.
                 self._log("plan", logging.WARNING, "safety: planned re-engagement failed (%s); converging at "
                           "limited speed instead", why)
-                s.slow = True
+                s.slow_since_s = now_s
                 flags["planning_failed"] = True
                 return self._follow(cmd, goal, now_s, flags)
             self._log("plan", logging.WARNING, "safety: planned move failed: %s; holding", why)
@@ -690,7 +696,7 @@ class SafetyLayer:
         done = t >= plan.trajectory.duration_s
         if done:
             s.plan = None
-            s.slow = plan.reengage  # catch up with a moving operator at limited speed
+            s.slow_since_s = now_s if plan.reengage else None  # catch up with a moving operator gently
         return self._finish(SafetyDecision(now_s, "plan", sent, "planned move" + (" (done)" if done else ""), goal,
                                            report.min_distance_m, planning=True, **flags))
 

@@ -21,11 +21,13 @@ CALIBRATION_GOAL_M = 0.005
 CALIBRATION_GOAL_DEG = 1.0
 
 
-def _stats(values: list[float]) -> dict[str, float | int | None]:
+def summary_stats(values: list[float]) -> dict[str, float | int | None]:
+    """Mean, median, 95th and 99th percentiles, maximum and count (None each when empty)."""
     if not values:
-        return {"mean": None, "p95": None, "max": None, "n": 0}
+        return {"mean": None, "p50": None, "p95": None, "p99": None, "max": None, "n": 0}
     arr = np.asarray(values, dtype=np.float64)
-    return {"mean": round(float(arr.mean()), 5), "p95": round(float(np.percentile(arr, 95)), 5),
+    p50, p95, p99 = (round(float(v), 5) for v in np.percentile(arr, [50, 95, 99]))
+    return {"mean": round(float(arr.mean()), 5), "p50": p50, "p95": p95, "p99": p99,
             "max": round(float(arr.max()), 5), "n": int(arr.size)}
 
 
@@ -65,7 +67,7 @@ class PerceptionScore:
         judged = [(truth, raw) for truth, raw, _, seen in self.gestures if seen or truth is Gesture.NONE]
         raw_ok = sum(truth == raw for truth, raw in judged)
         stable_ok = sum(truth == stable for truth, _, stable, _ in self.gestures)
-        wrist = _stats(errors)
+        wrist = summary_stats(errors)
         calib = self.calibration_error
         report: dict[str, Any] = {
             "frames": n,
@@ -73,7 +75,7 @@ class PerceptionScore:
             "wrist_available_fraction": round(len(errors) / n, 4) if n else 0.0,
             "gesture_accuracy": round(raw_ok / len(judged), 4) if judged else 0.0,
             "gesture_accuracy_debounced": round(stable_ok / n, 4) if n else 0.0,
-            "latency_ms": _stats(self.total_ms),
+            "latency_ms": summary_stats(self.total_ms),
             "calibration_error": None if calib is None else {"translation_m": round(calib[0], 5),
                                                                "rotation_deg": round(calib[1], 4)},
         }

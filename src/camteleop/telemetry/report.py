@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from camteleop.telemetry.evaluation import _stats
+from camteleop.telemetry.evaluation import summary_stats
 
 
 @dataclass
@@ -56,14 +56,14 @@ class RunLog:
             "placed": sorted(self.objects_placed),
             "success": self.objects_total > 0 and len(self.objects_placed) == self.objects_total,
             "duration_s": round(self.duration_s, 2),
-            "wrist_error_m": _stats(wrist_err),
-            "ee_error_m": _stats(ee_err),
+            "wrist_error_m": summary_stats(wrist_err),
+            "ee_error_m": summary_stats(ee_err),
             "min_clearance_m": None if not np.isfinite(self.min_clearance_m) else round(self.min_clearance_m, 4),
             "commands_sent": self.commands_sent,
             "commands_rejected": self.commands_rejected,
             "commands_clamped": self.commands_clamped,
             "commands_held": self.commands_held,
-            "latency_ms": _stats(self.latency_ms),
+            "latency_ms": summary_stats(self.latency_ms),
             "gesture_events": [{"t_s": round(t, 2), "gesture": g, "mode": m} for t, g, m in self.gestures],
             "mode_events": [{"t_s": round(t, 2), "event": e, "mode": m} for t, e, m in self.events],
             "grasps": self.grasps,

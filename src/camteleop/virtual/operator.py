@@ -52,6 +52,10 @@ class Phase(abc.ABC):
     move_s = 0.0  # the minimum-jerk move to the goal takes this long (0: hold the current wrist)
 
 
+#: Largest visual correction of the wrist (marker frame, metres): about 4.5 cm of robot motion at the default scale.
+MAX_CORRECTION_M = 0.03
+
+
 @dataclass
 class MoveTo(Phase):
     """Move the robot's hand to a pose, then hold it there a while."""
@@ -64,14 +68,25 @@ class MoveTo(Phase):
     hold_s: float = 0.6
     correct: bool = True
     min_move_s: float = 0.6
+    tolerance_m: float = 0.015
+    wait_s: float = 6.0
 
     def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
         """See :meth:`Phase.goal`."""
         return np.asarray(self.p_body, float), self.yaw_rad
 
     def finished(self, elapsed_s: float, view: OperatorView) -> bool:
-        """See :meth:`Phase.finished`."""
-        return elapsed_s >= self.move_s + self.hold_s
+        """See :meth:`Phase.finished`.
+
+        A correcting operator also waits (up to ``wait_s`` more) until the robot's hand is within
+        ``tolerance_m`` of the goal, as a person watching the robot would before the next step.
+        """
+        due = self.move_s + self.hold_s
+        if elapsed_s < due:
+            return False
+        if not self.correct or elapsed_s >= due + self.wait_s:
+            return True
+        return float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation)) < self.tolerance_m
 
 
 @dataclass
@@ -189,6 +204,9 @@ class VirtualOperator:
                 miss_body = p_goal_body - view.body_T_hand.translation
                 step = np.clip(self._gain * dt * (self._a.T @ miss_body) / self._scale, -0.01, 0.01)
                 self._correction += step
+                size = float(np.linalg.norm(self._correction))
+                if size > MAX_CORRECTION_M:  # a person corrects small misses, never chases a stuck robot
+                    self._correction *= MAX_CORRECTION_M / size
             wrist = self._start_marker + s * (self._goal_marker - self._start_marker) + self._correction
             phi = self._yaw0 + s * (self._yaw1 - self._yaw0)
         self._speed = float(np.linalg.norm(wrist - self._wrist) / dt) if dt > 0 else 0.0

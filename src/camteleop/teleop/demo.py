@@ -1,0 +1,212 @@
+"""The demo: the virtual operator performs the paper's pick-and-place task through the whole system.
+
+Per mode (manual, semi-autonomous) a fresh simulation: the operator's RGB-D view is rendered, the ArUco marker
+calibrated, the wrist and hand tracked, the shared controller maps the wrist to the robot, the safety layer
+verifies every command, and the simulated Spot moves, grasps and carries for real. Time is simulated: the
+loop ticks at the safety rate, a camera frame arrives every 1/fps, physics advances between ticks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from camteleop.cameras.synthetic import SyntheticSource
+from camteleop.config import Config
+from camteleop.control.mapping import axis_matrix
+from camteleop.control.shared import SharedController
+from camteleop.errors import ConfigError
+from camteleop.perception.pipeline import PerceptionPipeline
+from camteleop.perception.session import calibration_for
+from camteleop.robots.sim import SimRobot
+from camteleop.safety.filter import SafetyLayer
+from camteleop.telemetry.overlay import VideoWriter, draw_overlay
+from camteleop.telemetry.report import RunLog
+from camteleop.teleop.loop import SimAutonomy, TeleopLoop
+from camteleop.teleop.tasks import manual_task, semi_task
+from camteleop.types import CommandSource
+from camteleop.virtual.operator import OperatorView, VirtualOperator
+from camteleop.virtual.scene import SceneConfig
+from camteleop.virtual.trackers import ScriptedBodyTracker, ScriptedHandTracker
+
+log = logging.getLogger(__name__)
+
+#: Scenarios: scene and the objects to place, in order.
+SCENARIOS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "paper": ("tabletop", ("chips_can", "bottle")),
+    "short": ("tabletop", ("chips_can",)),
+    "cluttered": ("cluttered", ("chips_can", "bottle")),
+}
+MODES = ("manual", "semi")
+#: The operator counts as holding still below this wrist speed, for at least SETTLED_S (end-effector error).
+SETTLED_SPEED_M_S, SETTLED_S = 0.05, 0.5
+
+
+def demo_config(cfg: Config) -> Config:
+    """The demo's settings on top of the user's: synthetic camera, the operator's shoulder, gripper pointing down.
+
+    Grasping from above needs the gripper to point straight down; the operator's palm roll turns it about the
+    vertical (the hand's x axis), so the IK tracks the full orientation.
+
+    The mapping's offset is set so that the virtual operator's shoulder (not the marker origin) stands for the
+    Spot shoulder, which the paper's mapping assumes.
+    """
+    scene = SceneConfig()
+    a = axis_matrix(cfg.control.axis_map)
+    shoulder_body = np.array([0.292, 0.0, 0.188])
+    offset = shoulder_body - cfg.control.scale * a @ np.asarray(scene.p_shoulder_marker)
+    control = dataclasses.replace(cfg.control, nominal_rpy_deg=(0.0, 90.0, 0.0), track_orientation="full",
+                                  offset_m=(float(offset[0]), float(offset[1]), float(offset[2])))
+    camera = dataclasses.replace(cfg.camera, source="synthetic", realtime=False, loop=False)
+    sim = dataclasses.replace(cfg.sim, initial_pose="ready")
+    return dataclasses.replace(cfg, control=control, camera=camera, sim=sim)
+
+
+def _placed(robot: SimRobot, names: tuple[str, ...]) -> list[str]:
+    box = next(o for o in robot.scene.obstacles if o.kind == "storage_box")
+    floor = next(s for s in box.shapes if s.part == "floor")
+    hx, hy = floor.size[0], floor.size[1]
+    out = []
+    for name in names:
+        p_world = robot.object_pose(name).translation + np.array([0.0, 0.0, 0.52])
+        d = p_world[:2] - np.asarray(box.pos_m[:2])
+        if abs(d[0]) < hx and abs(d[1]) < hy and p_world[2] < box.pos_m[2] + 0.2:
+            out.append(name)
+    return out
+
+
+def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path | None = None,
+             max_time_s: float = 150.0) -> RunLog:
+    """Run one mode of a scenario and return its log."""
+    if mode not in MODES:
+        raise ConfigError(f"--mode: {mode!r} is not allowed; choose one of {', '.join(MODES)} or both")
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"--scenario: {scenario!r} is not allowed; choose one of {', '.join(SCENARIOS)}")
+    scene_name, objects = SCENARIOS[scenario]
+    cfg = demo_config(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, scene=scene_name)))
+    cfg = dataclasses.replace(cfg, detection=dataclasses.replace(cfg.detection, seed=seed))
+    run = RunLog(mode=mode, objects_total=len(objects))
+    with SimRobot(cfg.sim) as robot:
+        safety = SafetyLayer(robot, robot.scene, cfg.safety, planner_seed=seed)
+        autonomy = SimAutonomy(robot, cfg)  # the operator may switch modes at any time
+        phases = (manual_task if mode == "manual" else semi_task)(robot.scene, objects, cfg.grasp)
+
+        def view() -> OperatorView:
+            state = safety.robot_state or robot.state()
+            return OperatorView(state.body_T_hand, autonomy.routine.running)
+
+        operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode}")
+        source = SyntheticSource(cfg.camera, operator, SceneConfig(), seed=seed)
+        with source:
+            calibration = calibration_for(cfg, source)
+            pipeline = PerceptionPipeline(cfg, calibration.camera_T_marker, ScriptedBodyTracker(source, seed=seed + 1),
+                                          ScriptedHandTracker(source, seed=seed + 2))
+            controller = SharedController(cfg.control)
+            loop = TeleopLoop(cfg, pipeline, controller, safety, autonomy)
+            _simulate(cfg, loop, robot, source, operator, run, video_dir, max_time_s)
+            pipeline.close()
+        run.objects_placed = _placed(robot, objects)
+        run.events = [(e.t_s, e.name, str(e.mode)) for e in controller.events]
+        if mode == "semi":
+            run.grasps = [{"t_s": round(t, 2), "stage": s, "why": w} for t, s, w in autonomy.routine.history]
+        counters = safety.counters
+        run.commands_rejected = counters.commands_rejected
+        run.commands_clamped = counters.commands_clamped
+    return run
+
+
+def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticSource, operator: VirtualOperator,
+              run: RunLog, video_dir: Path | None, max_time_s: float) -> None:
+    dt = 1.0 / cfg.safety.rate_hz
+    frame_dt = 1.0 / cfg.camera.fps
+    a = axis_matrix(cfg.control.axis_map)
+    scale, offset = cfg.control.scale, np.asarray(cfg.control.offset_m)
+    video = None
+    if video_dir is not None:
+        video = VideoWriter(video_dir / f"demo_{run.mode}.mp4", cfg.camera.fps)
+    t, next_frame = 0.0, 0.0
+    last_gesture = None
+    pending_latency: float | None = None
+    truth = None
+    slow_since = 0.0
+    with tqdm(total=int(max_time_s), unit="s", desc=f"demo {run.mode}", file=sys.stderr, disable=None,
+              bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} sim s") as bar:
+        while t < max_time_s and not operator.done:
+            if t >= next_frame:
+                next_frame += frame_dt
+                frame = source.read()
+                truth = source.truth(frame.seq)
+                t0 = time.perf_counter()
+                obs = loop.observe(frame, t)
+                pending_latency = (time.perf_counter() - t0) * 1e3
+                run.frame_t_s.append(t)
+                run.wrist_true.append(np.asarray(truth.p_wrist_marker))
+                run.wrist_est.append(None if obs.p_wrist_marker is None else np.asarray(obs.p_wrist_marker))
+                run.wrist_speed_mps.append(truth.speed_mps)
+                if obs.gesture != last_gesture:
+                    run.gestures.append((t, obs.gesture.value, loop.controller.mode.value))
+                    last_gesture = obs.gesture
+                if video is not None:
+                    left = draw_overlay(frame.color, obs, frame.intrinsics, loop.pipeline.camera_T_marker)
+                    right, _ = robot.render("scene")
+                    video.write(np.concatenate([left, right], axis=1))
+            record = loop.tick(t)
+            if pending_latency is not None:
+                run.latency_ms.append(pending_latency + record.tick_ms)
+                pending_latency = None
+            decision = record.decision
+            if np.isfinite(decision.min_clearance_m):
+                run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
+            run.commands_sent += decision.sent is not None
+            run.commands_held += decision.held
+            state = loop.safety.robot_state
+            if state is not None and truth is not None:
+                run.tick_t_s.append(t)
+                run.target_true_body.append(scale * a @ np.asarray(truth.p_wrist_marker) + offset)
+                est = loop.latest.p_wrist_marker if loop.latest is not None else None
+                run.target_est_body.append(None if est is None else scale * a @ np.asarray(est) + offset)
+                run.hand_body.append(state.body_T_hand.translation.copy())
+                cmd = record.command
+                if truth.speed_mps >= SETTLED_SPEED_M_S:
+                    slow_since = t
+                # The end-effector error is the steady-state error: the operator has held still for a moment
+                # (tracking lag behind a moving wrist is the speed limit's doing, plotted separately).
+                following = (cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
+                             and decision.action == "follow" and not decision.clamped_workspace
+                             and t - slow_since >= SETTLED_S)
+                run.following.append(bool(following))
+            robot.advance(dt)
+            t += dt
+            if int(t) > bar.n:
+                bar.update(int(t) - bar.n)
+    if video is not None:
+        video.close()
+    run.duration_s = t
+    run.operator_done = operator.done
+
+
+def run_demo(cfg: Config, modes: tuple[str, ...], scenario: str, seed: int, out: Path,
+             video: bool) -> dict[str, Any]:
+    """Run the modes and write the report; returns it."""
+    from camteleop.telemetry.report import write_report
+
+    t0 = time.perf_counter()
+    runs = [run_mode(cfg, mode, scenario, seed, out if video else None) for mode in modes]
+    wall_s = time.perf_counter() - t0
+    ee = [r.summary()["ee_error_m"]["mean"] for r in runs]
+    lat = [r.summary()["latency_ms"]["p50"] for r in runs]
+    goals = {
+        "all_objects_placed": all(r.summary()["success"] for r in runs),
+        "ee_error_mean_below_0.03m": all(e is not None and e < 0.03 for e in ee),
+        "latency_p50_below_50ms": all(v is not None and v < 50.0 for v in lat),
+        "no_collision": all(r.min_clearance_m >= 0.0 for r in runs),
+    }
+    return write_report(out, runs, {"scenario": scenario, "seed": seed, "wall_time_s": round(wall_s, 1),
+                                    "goals": goals})
