@@ -67,7 +67,7 @@ def test_track_reports_user_mistakes_without_a_traceback(tmp_path: Path, caplog:
 
 def test_demo_writes_a_report_that_meets_its_goals(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--seed", "3"]) == 0
+    assert main(["demo", "--perception-only", "--out", str(out), "--seed", "3"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["wrist_error_m"]["mean"] < 0.03
     assert report["gesture_accuracy"] >= 0.95

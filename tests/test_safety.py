@@ -351,13 +351,17 @@ def test_reengagement_after_a_loss_is_slow_or_planned(layer: SafetyLayer, robot:
     after = run.decisions[n0:]
     assert all(d.held_reengaging for d in after[:CFG.reengage_stable_ticks - 1])
     assert not after[CFG.reengage_stable_ticks].held
-    hands = np.array([d.sent.body_T_hand_target.translation for d in after if d.sent is not None
-                      and d.sent.body_T_hand_target is not None])
-    # Limited speed until the hand is on target (ON_TARGET_M), the normal limit after that.
+    sent = [d for d in after if d.sent is not None and d.sent.body_T_hand_target is not None]
+    hands = np.array([d.sent.body_T_hand_target.translation for d in sent])
+    # Limited speed, ramping up over reengage_ramp_s, until the hand is on target; the normal limit after that.
     on = int(np.argmax(np.linalg.norm(hands - near, axis=1) < ON_TARGET_M))
     assert on > 0
     steps = np.linalg.norm(np.diff(hands, axis=0), axis=1)
-    assert np.max(steps[:on]) <= CFG.reengage_speed_m_s * DT * 1.03
+    t_engaged = next(d.t_s for d in after if d.action == "follow")
+    ramp = np.clip((np.array([d.t_s for d in sent[1:]]) - t_engaged) / CFG.reengage_ramp_s, 0.0, 1.0)
+    cap = (CFG.reengage_speed_m_s + (CFG.max_linear_speed_m_s - CFG.reengage_speed_m_s) * ramp) * DT * 1.03
+    assert np.all(steps[:on] <= cap[:on] + 1e-9)
+    assert steps[0] <= CFG.reengage_speed_m_s * DT * 1.03
     assert np.max(steps) <= CFG.max_linear_speed_m_s * DT * 1.03
     assert np.linalg.norm(robot.state().body_T_hand.translation - near) < 0.01
     # A far target after another loss: a planned move, no lunge.

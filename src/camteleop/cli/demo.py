@@ -1,10 +1,12 @@
-"""``camteleop demo``: the virtual operator through the whole perception pipeline, scored against the truth.
+"""``camteleop demo``: the paper's pick-and-place in simulation, driven by a virtual operator seen by a camera.
 
-The operator is scripted and seen by a simulated RGB-D camera.
+For each mode (manual, semi-autonomous) the virtual operator stands in front of a simulated RGB-D camera with
+an ArUco board; the whole system runs as it would live (calibration, wrist and hand tracking, gestures,
+shared control, the grasp routine, the safety layer) against the simulated Spot, on simulated time. Writes
+``DIR/report.json``, ``DIR/report.html`` with its plots and, with ``--video``, ``DIR/demo_<mode>.mp4``.
 
-Until the simulated robot lands this is the perception half of the demo: it calibrates on the rendered
-ArUco marker, tracks the scripted wrist and hand, and writes ``report.json``, ``observations.jsonl``,
-``wrist.png`` (estimate vs truth per axis) and, with ``--video``, an annotated video.
+``--perception-only`` runs just the camera half on the scripted operator and scores it against the truth
+(``report.json``, ``observations.jsonl``, ``wrist.png``).
 """
 
 from __future__ import annotations
@@ -28,13 +30,37 @@ def register(sub: Any) -> None:
     p = sub.add_parser("demo", help="run the simulated demo and write its report", description=__doc__)
     add_config_args(p)
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR", help="output folder")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor and tracker noise")
-    p.add_argument("--video", action="store_true", help="also write an annotated video (demo.mp4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor, tracker and detector noise")
+    p.add_argument("--mode", choices=("manual", "semi", "both"), default="both", help="which mode(s) to run")
+    p.add_argument("--scenario", default="paper", help="paper (two objects), short (one object) or cluttered")
+    p.add_argument("--video", action="store_true", help="also write an annotated video per mode")
+    p.add_argument("--perception-only", action="store_true",
+                   help="only the camera half, scored against the scripted truth")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo; returns 0 when every goal is met, 1 otherwise."""
+    if args.perception_only:
+        return _perception_only(args)
+    from camteleop.teleop.demo import MODES, run_demo
+
+    cfg = config_from_args(args)
+    modes = MODES if args.mode == "both" else (args.mode,)
+    report = run_demo(cfg, modes, args.scenario, args.seed, args.out, args.video)
+    for mode, summary in report["modes"].items():
+        log.info("%s: %d/%d objects placed in %.1f s; end-effector error mean %s m; latency p50 %s ms", mode,
+                 summary["objects_placed"], summary["objects_total"], summary["duration_s"],
+                 summary["ee_error_m"]["mean"], summary["latency_ms"]["p50"])
+    log.info("report: %s", args.out / "report.html")
+    failed = [name for name, ok in report["goals"].items() if not ok]
+    if failed:
+        log.error("demo goals not met: %s", ", ".join(failed))
+        return 1
+    return 0
+
+
+def _perception_only(args: argparse.Namespace) -> int:
     from camteleop.cameras.synthetic import SyntheticSource
     from camteleop.perception.pipeline import PerceptionPipeline
     from camteleop.perception.session import calibration_for, observe

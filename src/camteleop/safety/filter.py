@@ -305,7 +305,7 @@ class SafetyLayer:
         names = tuple(object_names)
         for model in (self.ik, self.checker, self.plan_checker):
             model.set_excluded_objects(names)
-        self._log("contacts", logging.INFO, "safety: contacts allowed with %s", list(names) or "nothing")
+        log.debug("safety: contacts allowed with %s", list(names) or "nothing")
 
     def resync(self) -> None:
         """Re-read the robot's joints on the next tick (after the robot was moved by something else)."""

@@ -64,7 +64,9 @@ def demo_config(cfg: Config) -> Config:
     offset = shoulder_body - cfg.control.scale * a @ np.asarray(scene.p_shoulder_marker)
     control = dataclasses.replace(cfg.control, nominal_rpy_deg=(0.0, 90.0, 0.0), track_orientation="full",
                                   offset_m=(float(offset[0]), float(offset[1]), float(offset[2])))
-    camera = dataclasses.replace(cfg.camera, source="synthetic", realtime=False, loop=False)
+    # 320 x 240 (the D435's smallest 4:3 colour mode, the same field of view): rendering the operator's view is
+    # most of the demo's time on a CPU, and the wrist error stays well inside its goal.
+    camera = dataclasses.replace(cfg.camera, source="synthetic", realtime=False, loop=False, width=320, height=240)
     sim = dataclasses.replace(cfg.sim, initial_pose="ready")
     return dataclasses.replace(cfg, control=control, camera=camera, sim=sim)
 
@@ -103,7 +105,7 @@ def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path |
             return OperatorView(state.body_T_hand, autonomy.routine.running)
 
         operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode}")
-        source = SyntheticSource(cfg.camera, operator, SceneConfig(), seed=seed)
+        source = SyntheticSource(cfg.camera, operator, seed=seed)
         with source:
             calibration = calibration_for(cfg, source)
             pipeline = PerceptionPipeline(cfg, calibration.camera_T_marker, ScriptedBodyTracker(source, seed=seed + 1),

@@ -34,6 +34,9 @@ from camteleop.types import ArmCommand, ControlMode, OperatorObservation, RGBDFr
 
 log = logging.getLogger(__name__)
 
+#: An object just released stays an allowed contact until the hand is this far from where it let go, metres.
+RELEASE_CLEAR_M = 0.15
+
 
 class SimAutonomy:
     """The semi-autonomous side in simulation: hand-camera detection, target selection, the grasp routine.
@@ -53,6 +56,8 @@ class SimAutonomy:
         self._next_detect_s = 0.0
         self.detect_period_s = 0.2  # the detector runs at 5 Hz, as the paper's YOLO did
         self._allowed: set[str] = set()
+        self._held: str | None = None
+        self._released: tuple[str, np.ndarray] | None = None
         self.target: ObjectEstimate | None = None
 
     def observe(self, now_s: float, body_T_hand: Pose) -> None:
@@ -99,6 +104,19 @@ class SimAutonomy:
             safety.set_object_pose(name, pose)
         held = self.robot.held_object()
         allowed = {held} if held else set()
+        p_hand = None if body_T_hand is None else body_T_hand.translation
+        if held:
+            self._held = held
+        elif self._held is not None and p_hand is not None:
+            # Just released: the jaws are still around it until the hand has backed off.
+            self._released = (self._held, p_hand.copy())
+            self._held = None
+        if self._released is not None and p_hand is not None:
+            name, p_release = self._released
+            if float(np.linalg.norm(p_hand - p_release)) < RELEASE_CLEAR_M:
+                allowed.add(name)
+            else:
+                self._released = None
         if grasp_target is not None:
             allowed.add(min(poses, key=lambda n: float(np.linalg.norm(
                 poses[n].translation[:2] - grasp_target.p_top_body[:2]))))
