@@ -64,8 +64,12 @@ log = logging.getLogger(__name__)
 RESYNC_RAD = 0.3
 #: A re-engaging arm is "on target" (back to full speed) within this distance, metres.
 ON_TARGET_M = 0.02
-#: A planned command is "the same target" as the running plan within these.
+#: A planned command is "the same target" as a failed plan within these.
 SAME_TARGET_M, SAME_TARGET_RAD = 0.02, math.radians(5.0)
+#: A planned command replans (or plans at all) only when its goal is further than these from the running plan's
+#: goal (from the hand); closer, the collision-aware IK follows (a moving operator would otherwise replan at
+#: the camera's rate, and every plan starts and ends at rest).
+REPLAN_M, REPLAN_RAD = 0.10, math.radians(20.0)
 #: Speed checks allow this relative slack for the IK's linearisation.
 SPEED_SLACK = 1.02
 #: Planned paths keep the IK's collision margins less this, metres.
@@ -244,9 +248,9 @@ def _distance(a: RT, b: RT) -> tuple[float, float]:
     return (float(np.linalg.norm(a[1] - b[1])), float(np.linalg.norm(rotvec_from_rotation(a[0].T @ b[0]))))
 
 
-def _same_target(a: RT, b: RT) -> bool:
+def _same_target(a: RT, b: RT, tol_m: float = SAME_TARGET_M, tol_rad: float = SAME_TARGET_RAD) -> bool:
     d, r = _distance(a, b)
-    return d <= SAME_TARGET_M and r <= SAME_TARGET_RAD
+    return d <= tol_m and r <= tol_rad
 
 
 class SafetyLayer:
@@ -461,12 +465,13 @@ class SafetyLayer:
             s.slow_since_s = now_s
 
         if s.plan is not None:
-            if cmd.planned and not s.plan.reengage and not _same_target(_rt(s.plan.goal), _rt(goal)):
+            if cmd.planned and not s.plan.reengage and not _same_target(_rt(s.plan.goal), _rt(goal), REPLAN_M,
+                                                                         REPLAN_RAD):
                 return self._start_plan(cmd, goal, now_s, reengage=False, flags=flags)
             return self._continue_plan(now_s, goal, flags)
         if cmd.planned:
             assert s.hand_cmd is not None
-            if not _same_target(s.hand_cmd, _rt(goal)):
+            if not _same_target(s.hand_cmd, _rt(goal), REPLAN_M, REPLAN_RAD):
                 return self._start_plan(cmd, goal, now_s, reengage=False, flags=flags)
         return self._follow(cmd, goal, now_s, flags)
 

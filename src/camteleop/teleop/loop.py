@@ -34,7 +34,7 @@ from camteleop.types import ArmCommand, ControlMode, OperatorObservation, RGBDFr
 
 log = logging.getLogger(__name__)
 
-#: An object just released stays an allowed contact until the hand is this far from where it let go, metres.
+#: An allowed object stays allowed until the hand is this far from where it last qualified, metres.
 RELEASE_CLEAR_M = 0.15
 
 
@@ -56,8 +56,7 @@ class SimAutonomy:
         self._next_detect_s = 0.0
         self.detect_period_s = 0.2  # the detector runs at 5 Hz, as the paper's YOLO did
         self._allowed: set[str] = set()
-        self._held: str | None = None
-        self._released: tuple[str, np.ndarray] | None = None
+        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand position when it last qualified
         self.target: ObjectEstimate | None = None
 
     def observe(self, now_s: float, body_T_hand: Pose) -> None:
@@ -104,19 +103,6 @@ class SimAutonomy:
             safety.set_object_pose(name, pose)
         held = self.robot.held_object()
         allowed = {held} if held else set()
-        p_hand = None if body_T_hand is None else body_T_hand.translation
-        if held:
-            self._held = held
-        elif self._held is not None and p_hand is not None:
-            # Just released: the jaws are still around it until the hand has backed off.
-            self._released = (self._held, p_hand.copy())
-            self._held = None
-        if self._released is not None and p_hand is not None:
-            name, p_release = self._released
-            if float(np.linalg.norm(p_hand - p_release)) < RELEASE_CLEAR_M:
-                allowed.add(name)
-            else:
-                self._released = None
         if grasp_target is not None:
             allowed.add(min(poses, key=lambda n: float(np.linalg.norm(
                 poses[n].translation[:2] - grasp_target.p_top_body[:2]))))
@@ -125,6 +111,15 @@ class SimAutonomy:
             radius = self.cfg.grasp.over_object_radius_m
             allowed.update(n for n, pose in poses.items()
                            if np.linalg.norm(pose.translation[:2] - p[:2]) < radius)
+            # An object stays allowed until the hand is RELEASE_CLEAR_M from where it last qualified: a released
+            # (or toppled) object is still between the jaws until the hand has backed off.
+            for name in allowed:
+                self._sticky[name] = p.copy()
+            for name, p_last in list(self._sticky.items()):
+                if float(np.linalg.norm(p - p_last)) < RELEASE_CLEAR_M:
+                    allowed.add(name)
+                else:
+                    del self._sticky[name]
         if allowed != self._allowed:
             self._allowed = allowed
             safety.set_allowed_contacts(sorted(allowed))
