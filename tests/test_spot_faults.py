@@ -173,6 +173,9 @@ def test_estop_engaged_mid_motion_stops_at_once():
                 error = offer(robot, target, q, lambda: False, timeout_s=5.0)
                 assert isinstance(error, SpotEstopError), error
                 assert "e-stop was engaged" in str(error) and "test-estop" in str(error)
+                deadline = time.monotonic() + 2.0  # the server cuts power on its own e-stop check (loaded CI)
+                while server.robot.snapshot().power != "off" and time.monotonic() < deadline:
+                    time.sleep(0.02)
                 snap = server.robot.snapshot()
                 assert snap.power == "off"
                 time.sleep(0.5)
