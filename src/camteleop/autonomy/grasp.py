@@ -31,13 +31,19 @@ from camteleop.config import GraspConfig
 from camteleop.control.shared import GraspStatus
 from camteleop.errors import InvalidInputError
 from camteleop.geometry import FloatArray, Pose, rotation_angle_rad
-from camteleop.robots.base import RobotState
+from camteleop.robots.base import SPOT_ARM_JOINTS, RobotState
 from camteleop.types import ArmCommand, CommandSource, ControlMode, Intrinsics
 
 log = logging.getLogger(__name__)
 
-SHOULDER_BODY_M = np.array([0.292, 0.0, 0.188])
+#: The arm's shoulder (sh0 axis origin) in the body frame, metres.
+SHOULDER_BODY_M = np.array(SPOT_ARM_JOINTS[0].origin_m)
 UP = np.array([0.0, 0.0, 1.0])
+
+
+def shoulder_yaw_rad(p_body: FloatArray) -> float:
+    """Heading of a body-frame point seen from the shoulder (the yaw of a top-down grasp that reaches out to it)."""
+    return float(np.arctan2(p_body[1] - SHOULDER_BODY_M[1], p_body[0] - SHOULDER_BODY_M[0]))
 
 
 @dataclass(frozen=True)
@@ -107,7 +113,7 @@ def plan_topdown_grasp(name: str, p_top_body: FloatArray, model: ObjectModel, cf
     p_top = np.asarray(p_top_body, float)
     if p_top.shape != (3,) or not np.all(np.isfinite(p_top)):
         raise InvalidInputError(f"object top must be 3 finite numbers, got {p_top_body!r}")
-    yaw = float(np.arctan2(p_top[1] - SHOULDER_BODY_M[1], p_top[0] - SHOULDER_BODY_M[0]))
+    yaw = shoulder_yaw_rad(p_top)
     radial = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     p_grasp = p_top - model.grasp_below_top_m * UP - radial * (model.width_m / 2 + cfg.jaw_clearance_m)
     return GraspPlan(name, topdown_hand(p_grasp + cfg.approach_height_m * UP, yaw), topdown_hand(p_grasp, yaw),

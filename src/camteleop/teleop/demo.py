@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from camteleop.autonomy.grasp import SHOULDER_BODY_M
 from camteleop.cameras.synthetic import SyntheticSource
 from camteleop.config import Config
 from camteleop.control.mapping import axis_matrix
@@ -26,6 +27,7 @@ from camteleop.errors import ConfigError
 from camteleop.perception.pipeline import PerceptionPipeline
 from camteleop.perception.session import calibration_for
 from camteleop.robots.sim import SimRobot
+from camteleop.robots.spot_model import BODY_HEIGHT_M
 from camteleop.safety.filter import SafetyLayer
 from camteleop.telemetry.overlay import VideoWriter, draw_overlay
 from camteleop.telemetry.report import RunLog
@@ -60,8 +62,7 @@ def demo_config(cfg: Config) -> Config:
     """
     scene = SceneConfig()
     a = axis_matrix(cfg.control.axis_map)
-    shoulder_body = np.array([0.292, 0.0, 0.188])
-    offset = shoulder_body - cfg.control.scale * a @ np.asarray(scene.p_shoulder_marker)
+    offset = SHOULDER_BODY_M - cfg.control.scale * a @ np.asarray(scene.p_shoulder_marker)
     control = dataclasses.replace(cfg.control, nominal_rpy_deg=(0.0, 90.0, 0.0), track_orientation="full",
                                   offset_m=(float(offset[0]), float(offset[1]), float(offset[2])))
     # 320 x 240 (the D435's smallest 4:3 colour mode, the same field of view): rendering the operator's view is
@@ -77,7 +78,7 @@ def _placed(robot: SimRobot, names: tuple[str, ...]) -> list[str]:
     hx, hy = floor.size[0], floor.size[1]
     out = []
     for name in names:
-        p_world = robot.object_pose(name).translation + np.array([0.0, 0.0, 0.52])
+        p_world = robot.object_pose(name).translation + np.array([0.0, 0.0, BODY_HEIGHT_M])
         d = p_world[:2] - np.asarray(box.pos_m[:2])
         if abs(d[0]) < hx and abs(d[1]) < hy and p_world[2] < box.pos_m[2] + 0.2:
             out.append(name)
@@ -202,10 +203,11 @@ def run_demo(cfg: Config, modes: tuple[str, ...], scenario: str, seed: int, out:
     t0 = time.perf_counter()
     runs = [run_mode(cfg, mode, scenario, seed, out if video else None) for mode in modes]
     wall_s = time.perf_counter() - t0
-    ee = [r.summary()["ee_error_m"]["mean"] for r in runs]
-    lat = [r.summary()["latency_ms"]["p50"] for r in runs]
+    summaries = [r.summary() for r in runs]
+    ee = [s["ee_error_m"]["mean"] for s in summaries]
+    lat = [s["latency_ms"]["p50"] for s in summaries]
     goals = {
-        "all_objects_placed": all(r.summary()["success"] for r in runs),
+        "all_objects_placed": all(s["success"] for s in summaries),
         "ee_error_mean_below_0.03m": all(e is not None and e < 0.03 for e in ee),
         "latency_p50_below_50ms": all(v is not None and v < 50.0 for v in lat),
         "no_collision": all(r.min_clearance_m >= 0.0 for r in runs),

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from camteleop.autonomy.grasp import OBJECT_MODELS, SHOULDER_BODY_M, plan_topdown_grasp
+from camteleop.autonomy.grasp import OBJECT_MODELS, plan_topdown_grasp, shoulder_yaw_rad
 from camteleop.config import GraspConfig
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
@@ -23,10 +23,6 @@ CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bott
 RELEASE_HEIGHT_M = 0.05  # hand height above the box floor's frame when releasing
 
 G = Gesture
-
-
-def _yaw(p_body: np.ndarray) -> float:
-    return float(np.arctan2(p_body[1] - SHOULDER_BODY_M[1], p_body[0] - SHOULDER_BODY_M[0]))
 
 
 def _object_top_body(scene: SceneSpec, name: str) -> np.ndarray:
@@ -49,12 +45,13 @@ def _carry_to_box(scene: SceneSpec, p_from: np.ndarray, yaw_from: float, gesture
     release = np.array([box[0], box[1], RELEASE_HEIGHT_M])
     return [
         MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
-        MoveTo(via, _yaw(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
-        MoveTo(above_box, _yaw(box), gesture, "above the box", speed_mps=0.5, hold_s=0.2, correct=False),
+        MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
+        MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.2, correct=False),
         Show(G.NONE, 0.5, "hand out of view while carrying (the gripper must stay closed)"),
-        MoveTo(release, _yaw(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
+        MoveTo(release, shoulder_yaw_rad(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
         Show(G.OPEN_PALM, 1.0, "release"),
-        MoveTo(above_box, _yaw(box), G.OPEN_PALM, "out of the box", speed_mps=0.4, hold_s=0.2, correct=False),
+        MoveTo(above_box, shoulder_yaw_rad(box), G.OPEN_PALM, "out of the box", speed_mps=0.4, hold_s=0.2,
+               correct=False),
     ]
 
 
@@ -65,7 +62,7 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
     for name in objects:
         plan = plan_topdown_grasp(name, _object_top_body(scene, name), OBJECT_MODELS[scene.object(name).label],
                                   grasp)
-        yaw = _yaw(plan.body_T_grasp.translation)
+        yaw = shoulder_yaw_rad(plan.body_T_grasp.translation)
         phases += [
             MoveTo(plan.body_T_pregrasp.translation, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8),
             MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.15,
@@ -85,10 +82,10 @@ def semi_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) ->
         top = _object_top_body(scene, name)
         above = top + np.array([0.0, 0.0, grasp.approach_height_m + 0.12])
         phases += [
-            MoveTo(above, _yaw(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8),
+            MoveTo(above, shoulder_yaw_rad(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8),
             Show(G.FIST, 0.6, f"fist over the {name}: grasp it"),
             FollowRobot(G.FIST, "the robot grasps; the hand follows"),
-            *_carry_to_box(scene, np.array([top[0], top[1], CARRY_HEIGHT_M]), _yaw(top), G.FIST),
+            *_carry_to_box(scene, np.array([top[0], top[1], CARRY_HEIGHT_M]), shoulder_yaw_rad(top), G.FIST),
         ]
     phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
     return phases

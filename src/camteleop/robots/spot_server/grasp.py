@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from camteleop.autonomy.grasp import topdown_hand
+from camteleop.autonomy.grasp import UP, shoulder_yaw_rad, topdown_hand
 from camteleop.errors import CamTeleopError
 from camteleop.geometry import Pose
-from camteleop.robots.base import JAW_CLOSED_RAD, JAW_OPEN_RAD, SPOT_ARM_JOINTS
+from camteleop.robots.base import JAW_CLOSED_RAD, JAW_OPEN_RAD
 from camteleop.robots.spot_server.robot import (
     APPLYING_FORCE,
     AT_GOAL,
@@ -45,8 +45,6 @@ from camteleop.types import Intrinsics
 
 log = logging.getLogger(__name__)
 
-SHOULDER_BODY_M = np.array(SPOT_ARM_JOINTS[0].origin_m)
-UP = np.array([0.0, 0.0, 1.0])
 PRE_GRASP_M = 0.15
 LIFT_M = 0.20
 #: Non-terminal and terminal states (the Manipulation API's enum names).
@@ -204,7 +202,7 @@ class PickRoutine:
                          f"nothing graspable at {np.round(p_body, 3).tolist()} m (body)")
         name = best[1]
         base, spec = next((b, s) for n, b, s in objects if n == name)
-        yaw = math.atan2(base[1] - SHOULDER_BODY_M[1], base[0] - SHOULDER_BODY_M[0])
+        yaw = shoulder_yaw_rad(base)
         radial = np.array([math.cos(yaw), math.sin(yaw), 0.0])
         # The fixed jaw's surface is the hand frame's x axis: put it just beside the object.
         p_grasp = base + spec.grasp_height_m * UP - radial * (spec.grasp_width_m / 2 + 0.008)
