@@ -283,11 +283,16 @@ class SpeedLimit:
         #: Share of the speed limits allowed now (the IK slows down near obstacles).
         self.scale = 1.0
 
+    def bounds(self, dt: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The box on the arm joints' displacement, (lower, upper)."""
+        band = self.scale * self.speed_rad_s * dt
+        return -band, band
+
     def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
         """Symmetric box."""
         mink = _import_mink()
-        band = self.scale * self.speed_rad_s * dt
-        return mink.Constraint(G=self._G, h=np.concatenate([band, band]))
+        lower, upper = self.bounds(dt)
+        return mink.Constraint(G=self._G, h=np.concatenate([upper, -lower]))
 
 
 class AccelerationLimit:
@@ -306,11 +311,16 @@ class AccelerationLimit:
         self.accel_rad_s2 = np.asarray(accel_rad_s2, dtype=np.float64)
         self.dq_prev = np.zeros(len(dofs))
 
+    def bounds(self, dt: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The box on the arm joints' displacement, (lower, upper)."""
+        band = self.accel_rad_s2 * dt * dt
+        return self.dq_prev - band, self.dq_prev + band
+
     def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
         """Box around the previous step."""
         mink = _import_mink()
-        band = self.accel_rad_s2 * dt * dt
-        return mink.Constraint(G=self._G, h=np.concatenate([self.dq_prev + band, band - self.dq_prev]))
+        lower, upper = self.bounds(dt)
+        return mink.Constraint(G=self._G, h=np.concatenate([upper, -lower]))
 
 
 def _register_limits() -> None:
@@ -481,7 +491,10 @@ class CollisionAwareIK:
             log.debug("IK: no feasible step (closest %s at %.4f m)", lim.closest, lim.min_distance_m)
             zero = np.zeros(NUM_ARM_JOINTS)
             return IKStep(q.copy(), zero, lim.min_distance_m, lim.closest, lim.rows, False, relaxed)
-        dq_arm = dq[col.arm_dofadr]
+        # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly.
+        dq_arm = np.clip(dq[col.arm_dofadr], *self._speed_limit.bounds(self.dt_s))
+        if not relaxed:
+            dq_arm = np.clip(dq_arm, *self.accel_limit.bounds(self.dt_s))
         return IKStep(q + dq_arm, dq_arm, lim.min_distance_m, lim.closest, lim.rows, True, relaxed)
 
     def solve(self, body_T_target: Pose, q_init_rad: ArrayLike, jaw_open_fraction: float = 0.0,
@@ -507,20 +520,21 @@ class CollisionAwareIK:
         q0 = arm_vector(q_init_rad, "q_init_rad").copy()
         if not np.all(np.isfinite(q0)):
             raise InvalidInputError(f"IK seed must be finite, got {q0.tolist()}")
-        best: IKSolution | None = None
-        seeds = [q0, None, np.asarray(READY_Q_RAD, dtype=np.float64)]
-        for seed in seeds:
-            if seed is None:  # the other wrist branch of the first result
-                assert best is not None
-                seed = _other_wrist_branch(np.asarray(best.q_arm_rad), ARM_LOWER_RAD, ARM_UPPER_RAD)
-            sol = self._descend(body_T_target, seed.copy(), jaw_open_fraction, mode, max_iterations, tol_m, tol_rad,
-                                step_scale, avoid_collisions)
+        def descend(seed: NDArray[np.float64]) -> IKSolution:
+            return self._descend(body_T_target, seed.copy(), jaw_open_fraction, mode, max_iterations, tol_m,
+                                 tol_rad, step_scale, avoid_collisions)
+
+        best = descend(q0)
+        if best.converged:
+            return best
+        for seed in (_other_wrist_branch(np.asarray(best.q_arm_rad), ARM_LOWER_RAD, ARM_UPPER_RAD),
+                     np.asarray(READY_Q_RAD, dtype=np.float64)):
+            sol = descend(seed)
             if sol.converged:
                 return sol
-            if best is None or sol.position_error_m + 0.1 * sol.rotation_error_rad < \
+            if sol.position_error_m + 0.1 * sol.rotation_error_rad < \
                     best.position_error_m + 0.1 * best.rotation_error_rad:
                 best = sol
-        assert best is not None
         return best
 
     def _descend(self, body_T_target: Pose, q: NDArray[np.float64], jaw_open_fraction: float, mode: str,
