@@ -139,7 +139,9 @@ def _look_down(robot: SpotRobot) -> None:
 def test_hand_image_with_depth_intrinsics_and_pose(server):
     with SpotRobot(spot_config(server), credentials=CREDS) as robot:
         _look_down(robot)
+        t_before = time.time()
         image = robot.hand_image()
+        t_after = time.time()
         frame = image.frame
         assert frame.color.shape == (480, 640, 3) and frame.color.dtype == np.uint8
         assert frame.depth_m is not None and frame.depth_m.shape == (480, 640)
@@ -149,7 +151,8 @@ def test_hand_image_with_depth_intrinsics_and_pose(server):
         sim_T_cam = server.robot.call(lambda sim: sim.body_T_camera("hand"))
         assert np.linalg.norm(image.body_T_camera.translation - sim_T_cam.translation) < 0.002
         assert image.frame_name_image_sensor == "hand_color_image_sensor"
-        assert abs(frame.t_s - time.time()) < 1.0
+        # Captured during the call, on the local clock (the robot's runs 2.5 s ahead), however slow the machine.
+        assert t_before - 0.3 < frame.t_s < t_after + 0.3
         # The cup's top, projected with the reported pose and intrinsics, is where the depth says it is.
         cup = server.robot.call(lambda sim: sim.object_pose("cup").translation)
         u, v, dist = _project(image, cup + np.array([0.0, 0.0, 0.1]))
