@@ -18,7 +18,7 @@ from camteleop.errors import CamTeleopError
 log = logging.getLogger(__name__)
 
 # Command modules, in the order `camteleop --help` lists them.
-COMMANDS = ("calibrate", "classify_hand", "track", "record", "bench", "demo", "sim", "sim_spot")
+COMMANDS = ("calibrate", "classify_hand", "track", "run", "record", "bench", "demo", "sim", "sim_spot")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -168,6 +168,14 @@ class TeleopLoop:
     def observe(self, frame: RGBDFrame | None, now_s: float) -> OperatorObservation:
         """Run perception on a frame (None: the camera timed out) and keep the observation for the next tick."""
         obs = self.pipeline.process(frame) if frame is not None else self.pipeline.no_frame(now_s, -1)
+        return self.accept(obs, now_s)
+
+    def accept(self, obs: OperatorObservation, now_s: float) -> OperatorObservation:
+        """Keep an observation computed outside the loop (a perception thread) for the next tick.
+
+        :meth:`observe` is ``pipeline.process`` followed by this; a live driver runs the pipeline unlocked and
+        only this (which touches what :meth:`tick` reads) under its lock.
+        """
         obs = dataclasses.replace(obs, t_s=now_s)  # the loop's clock: staleness is judged on arrival time
         self.latest = obs
         self._new_observation = True
