@@ -93,17 +93,36 @@ class OffscreenRenderer:
         """RGB (H x W x 3 uint8) and, if asked, depth along the optical axis (H x W float32 metres, NaN = far)."""
         r = self._renderer
         r.update_scene(data, camera=camera)
-        rgb = r.render()
         if not depth:
-            return rgb, None
-        r.enable_depth_rendering()
-        try:
-            depth_m = r.render().astype(np.float32, copy=False)
-        finally:
-            r.disable_depth_rendering()
+            return r.render(), None
+        rgb, depth_m = self._render_both()
         far_m = self._model.vis.map.zfar * self._model.stat.extent
         depth_m[depth_m >= 0.999 * far_m] = np.nan
         return rgb, depth_m
+
+    def _render_both(self) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+        """Colour and depth from one render pass.
+
+        ``mujoco.Renderer`` renders twice for them, and on a software GL each pass is most of a frame's cost. Its
+        GL objects are private attributes (MuJoCo is pinned to 4.0).
+        """
+        r = self._renderer
+        mujoco = import_mujoco()
+        h, w = r.height, r.width
+        rgb = np.empty((h, w, 3), dtype=np.uint8)
+        z = np.empty((h, w), dtype=np.float32)
+        if r._gl_context:
+            r._gl_context.make_current()
+        mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
+        mujoco.mjr_readPixels(rgb, z, r._rect, r._mjr_context)
+        # The window z of MuJoCo's reversed-Z perspective projection back to metres along the optical axis.
+        extent = self._model.stat.extent
+        near = np.float32(self._model.vis.map.znear * extent)
+        far = np.float32(self._model.vis.map.zfar * extent)
+        c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        depth_m = (d / (z.astype(np.float64) + c)).astype(np.float32)
+        return np.flipud(rgb).copy(), np.flipud(depth_m).copy()
 
     def segmentation(self, data: Any, camera: str | int) -> NDArray[np.int64]:
         """The geom id seen at each pixel (H x W; -1 where no geom is seen)."""

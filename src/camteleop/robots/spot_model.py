@@ -320,7 +320,7 @@ def document_xml(model_name: str, world_xml: str, *, camera_width: int = 640, ca
         'noslip_iterations="4"/>'
         '<statistic extent="2" center="0.6 0 0.5"/>'
         f'<visual><global offwidth="{max(camera_width, 640)}" offheight="{max(camera_height, 480)}"/>'
-        '<quality shadowsize="0"/><map znear="0.005" zfar="10"/>'
+        '<quality shadowsize="0" offsamples="0"/><map znear="0.005" zfar="10"/>'
         '<headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0 0 0"/></visual>'
         '<asset><texture name="sky" type="skybox" builtin="gradient" width="64" height="64" '
         'rgb1="0.75 0.82 0.9" rgb2="0.35 0.4 0.5"/>'

@@ -108,7 +108,7 @@ def _scene_xml(cfg: SceneConfig, n_segments: int) -> str:
     head = p_shoulder + np.array([0.19, -0.16, 0.04])
     w = cfg.wall_depth_m
     return f"""<mujoco model="operator_room">
-  <visual><global offwidth="{k.width}" offheight="{k.height}"/><quality shadowsize="0"/>
+  <visual><global offwidth="{k.width}" offheight="{k.height}"/><quality shadowsize="0" offsamples="0"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.55 0.55 0.55"/><map znear="0.005" zfar="3"/></visual>
   <asset>
     <texture name="marker" type="2d" file="marker.png"/>
