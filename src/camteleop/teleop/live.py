@@ -5,7 +5,8 @@ The demo drives the same loop on simulated time; here two threads share it:
 * the camera thread owns the frame source: it opens it, builds the loop (calibration reads the source, so it
   runs there too), then reads frames and runs perception. A GL context (the virtual operator's renderer) or a
   camera SDK belongs to the thread that made it, so nothing else touches the source. A camera timeout becomes
-  a "no frame" observation: the command goes stale and the safety layer holds the arm.
+  a "no frame" observation without a wrist position: the controller holds arm and gripper, and between
+  timeouts the command goes stale and the safety layer holds.
 * the calling thread ticks the loop at ``safety.rate_hz`` on ``time.monotonic``, advances a simulated robot's
   physics by the wall time that passed (a real robot's physics runs on the robot), and shows the operator view.
 
@@ -226,7 +227,9 @@ class _CameraThread(threading.Thread):
             if frame is None:
                 self.timeouts += 1
                 stalled_since = now if stalled_since is None else stalled_since
-                obs = loop.pipeline.no_frame(now, -1)
+                # The filter counts the missing frame, but a timeout is timeout_s without frames, not one dropped
+                # frame: no coasting wrist estimate, so the controller holds at once instead of re-sending it.
+                obs = dataclasses.replace(loop.pipeline.no_frame(now, -1), p_wrist_marker=None)
             else:
                 if stalled_since is not None:
                     log.info("camera frames are back after %.1f s", now - stalled_since)
@@ -310,6 +313,8 @@ def _tick_until_stopped(loop: TeleopLoop, camera: _CameraThread, lock: threading
                         window: OperatorWindow | None,
                         on_tick: Callable[[TeleopLoop, TickRecord], None] | None) -> str:
     period_s = 1.0 / loop.cfg.safety.rate_hz
+    log.info("live: ticking at %.0f Hz on wall time; Ctrl-C%s stops", loop.cfg.safety.rate_hz,
+             ", q or closing the window" if window is not None else "")
     start = clock()
     deadline = last_physics = start
     next_poll = start
