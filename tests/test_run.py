@@ -171,6 +171,10 @@ def test_camera_that_stops_holds_the_arm_and_the_gripper(caplog: pytest.LogCaptu
     assert "camera stopped delivering" in caplog.text
 
 
+def _no_constant(name: str) -> None:
+    raise AssertionError(f"not strict JSON: {name}")
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "camteleop", "run", *args]
 
@@ -184,7 +188,7 @@ def test_cli_synthetic_run_prints_its_summary() -> None:
                                "--json"), capture_output=True, text=True, timeout=120, env=_env())
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    summary = json.loads(proc.stdout.strip().splitlines()[-1], parse_constant=_no_constant)
     assert summary["stop_reason"] == "duration" and summary["source"] == "synthetic"
     assert summary["ticks"] > 100 and summary["frames"] > 0
     assert summary["safety"]["commands_sent"] > 0
@@ -223,6 +227,21 @@ def test_cli_stops_cleanly_on_sigint() -> None:
     if rc == 0:
         summary = json.loads(out.strip().splitlines()[-1])
         assert summary["stop_reason"] == "interrupted" and summary["ticks"] > 0
+
+
+def test_cli_plays_a_recording_to_its_end(tmp_path: Path) -> None:
+    rec = tmp_path / "rec"
+    made = subprocess.run([sys.executable, "-m", "camteleop", "record", "--source", "synthetic", "--out", str(rec),
+                           "--frames", "12", "--set", "camera.width=320", "--set", "camera.height=240"],
+                          capture_output=True, text=True, timeout=120, env=_env())
+    assert made.returncode == 0, made.stderr[-3000:]
+    proc = subprocess.run(_cli("--source", str(rec), "--no-window", "--json", "--set", "marker.frames=3"),
+                          capture_output=True, text=True, timeout=120, env=_env())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1], parse_constant=_no_constant)
+    assert summary["stop_reason"] == "source ended" and summary["frames"] > 0, summary
+    assert summary["safety"]["commands_rejected"] == 0
 
 
 @pytest.mark.parametrize("args, message", [

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import sys
 import threading
@@ -103,6 +104,8 @@ class LiveStats:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values."""
         out = dataclasses.asdict(self)
+        # Strict JSON has no Infinity (the safety layer's clearance before anything was checked).
+        out["safety"] = {k: v if math.isfinite(v) else None for k, v in self.safety.items()}
         out["duration_s"] = round(self.duration_s, 3)
         out["tick_rate_hz"] = round(self.tick_rate_hz, 2)
         out["frame_rate_hz"] = round(self.frame_rate_hz, 2)
