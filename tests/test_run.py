@@ -101,8 +101,10 @@ def _run(cfg: Config, on_tick: Callable[[TeleopLoop, TickRecord], None], stop: t
                          "gripper_sent": None if d.sent is None else d.sent.gripper_open_fraction})
             on_tick(loop, rec)
 
+        sim_t0 = robot.time_s
         stats = run_live(loop_for, source, robot, physics=robot.advance, duration_s=CAP_S, stop_event=stop,
                          on_tick=record)
+        rows.append({"sim_s": robot.time_s - sim_t0})
     return stats, rows
 
 
@@ -117,8 +119,11 @@ def test_live_loop_follows_the_operator_on_wall_time() -> None:
             stop.set()
 
     stats, rows = _run(cfg, on_tick, stop)
+    sim_s = rows.pop()["sim_s"]
     assert stats.stop_reason == "stop requested", stats.summary()
     assert stats.ticks == len(rows) > 0
+    # The physics kept with the wall clock (less what a too-slow simulation had to skip, counted).
+    assert sim_s + stats.physics_dropped_s == pytest.approx(stats.duration_s, abs=0.05)
     assert stats.tick_rate_hz > 30.0, stats.summary()  # 100 Hz asked; loose for a loaded machine
     assert stats.frames > 5 and stats.timeouts == 0
     assert stats.safety["commands_sent"] > 0 and stats.safety["commands_rejected"] == 0
@@ -154,6 +159,7 @@ def test_camera_that_stops_holds_the_arm_and_the_gripper(caplog: pytest.LogCaptu
 
     caplog.set_level("INFO")
     stats, rows = _run(cfg, on_tick, stop, wrap)
+    rows.pop()
     assert holder["stall_t"] is not None, f"the arm never followed: {stats.summary()}"
     assert stats.stop_reason == "stop requested" and stats.timeouts >= 3, stats.summary()
     stall_t = holder["stall_t"]

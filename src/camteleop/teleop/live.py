@@ -41,7 +41,7 @@ from camteleop.types import RGBDFrame
 
 log = logging.getLogger(__name__)
 
-#: Most wall time one tick's physics may catch up, seconds (a longer stall is not replayed as one big step).
+#: Most simulated time one tick may catch up, seconds: physics slower than real time drops the rest (counted).
 MAX_PHYSICS_STEP_S = 0.1
 #: The operator window is polled for key presses and closing at least this often, seconds.
 WINDOW_POLL_S = 0.05
@@ -80,6 +80,7 @@ class LiveStats:
             "camera failed: ...".
         safety: The safety layer's counters (commands sent, held, rejected, ...).
         tick_ms: Work per tick (tick + physics + window) p50/p99/max, milliseconds.
+        physics_dropped_s: Wall time the simulated physics could not keep up with (not simulated), seconds.
     """
 
     ticks: int = 0
@@ -90,6 +91,7 @@ class LiveStats:
     stop_reason: str = ""
     safety: dict[str, float | int] = field(default_factory=dict)
     tick_ms: dict[str, float] = field(default_factory=dict)
+    physics_dropped_s: float = 0.0
 
     @property
     def tick_rate_hz(self) -> float:
@@ -107,6 +109,7 @@ class LiveStats:
         # Strict JSON has no Infinity (the safety layer's clearance before anything was checked).
         out["safety"] = {k: v if math.isfinite(v) else None for k, v in self.safety.items()}
         out["duration_s"] = round(self.duration_s, 3)
+        out["physics_dropped_s"] = round(self.physics_dropped_s, 3)
         out["tick_rate_hz"] = round(self.tick_rate_hz, 2)
         out["frame_rate_hz"] = round(self.frame_rate_hz, 2)
         return out
@@ -160,6 +163,37 @@ class OperatorWindow:
         except self._cv2.error:  # already destroyed by the window manager
             pass
         self.closed = True
+
+
+class _WallClockPhysics:
+    """Keeps an in-process simulation's time with the wall clock.
+
+    ``advance(dt_s)`` runs a whole number of physics steps and returns the simulated time; what it ran short or
+    long is carried to the next call, so simulated time tracks wall time without drifting.
+    """
+
+    def __init__(self, advance: Callable[[float], float], now_s: float) -> None:
+        self.advance = advance
+        self._last_s = now_s
+        self._owed_s = 0.0
+        self._sim_s: float | None = None
+        self.dropped_s = 0.0
+
+    def catch_up(self, now_s: float) -> None:
+        """Advance the simulation by the wall time since the last call."""
+        self._owed_s += now_s - self._last_s
+        self._last_s = now_s
+        if self._owed_s > MAX_PHYSICS_STEP_S:
+            if not self.dropped_s:
+                log.warning("the simulation runs slower than real time: %.3f s of physics skipped (more may "
+                            "follow, counted in physics_dropped_s)", self._owed_s - MAX_PHYSICS_STEP_S)
+            self.dropped_s += self._owed_s - MAX_PHYSICS_STEP_S
+            self._owed_s = MAX_PHYSICS_STEP_S
+        if self._owed_s <= 0.0:
+            return
+        sim_s = float(self.advance(self._owed_s))
+        self._owed_s -= self._owed_s if self._sim_s is None else sim_s - self._sim_s
+        self._sim_s = sim_s
 
 
 class _CameraThread(threading.Thread):
@@ -250,7 +284,7 @@ class _CameraThread(threading.Thread):
 
 
 def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource, robot: RobotBackend, *,
-             physics: Callable[[float], object] | None = None, duration_s: float | None = None,
+             physics: Callable[[float], float] | None = None, duration_s: float | None = None,
              stop_event: threading.Event | None = None, window: OperatorWindow | None = None,
              on_tick: Callable[[TeleopLoop, TickRecord], None] | None = None) -> LiveStats:
     """Run the teleoperation loop live until Ctrl-C, window close, ``duration_s``, source end or ``stop_event``.
@@ -261,9 +295,10 @@ def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource,
             here before anything moves.
         source: The frame source, not opened yet: the camera thread opens and closes it.
         robot: The robot the loop's safety layer wraps; held with ``robot.stop()`` at the end.
-        physics: For a robot simulated in this process, advances its physics by a number of seconds
-            (``SimRobot.advance``); called after every tick with the wall time since the previous call. None for
-            a robot whose physics runs elsewhere (a real Spot, ``camteleop sim-spot``).
+        physics: For a robot simulated in this process: advances its physics by about a number of seconds and
+            returns the simulated time (``SimRobot.advance``). Called after every tick so that simulated time
+            keeps with wall time. None for a robot whose physics runs elsewhere (a real Spot, ``camteleop
+            sim-spot``).
         duration_s: Stop after this much wall time of ticking, seconds (None: run until stopped).
         stop_event: Set it (from any thread) to stop the run.
         window: Show the operator view here (None: headless). Create it on the calling thread.
@@ -312,14 +347,15 @@ def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource,
 
 def _tick_until_stopped(loop: TeleopLoop, camera: _CameraThread, lock: threading.Lock, clock: Callable[[], float],
                         stop: threading.Event, stats: LiveStats, work_ms: list[float],
-                        physics: Callable[[float], object] | None, duration_s: float | None,
+                        physics: Callable[[float], float] | None, duration_s: float | None,
                         window: OperatorWindow | None,
                         on_tick: Callable[[TeleopLoop, TickRecord], None] | None) -> str:
     period_s = 1.0 / loop.cfg.safety.rate_hz
     log.info("live: ticking at %.0f Hz on wall time; Ctrl-C%s stops", loop.cfg.safety.rate_hz,
              ", q or closing the window" if window is not None else "")
     start = clock()
-    deadline = last_physics = start
+    deadline = start
+    sim = _WallClockPhysics(physics, start) if physics is not None else None
     next_poll = start
     reason = "stop requested"
     try:
@@ -331,10 +367,8 @@ def _tick_until_stopped(loop: TeleopLoop, camera: _CameraThread, lock: threading
             with lock:
                 record = loop.tick(now)
             stats.ticks += 1
-            if physics is not None:
-                t = clock()
-                physics(min(max(t - last_physics, period_s * 0.5), MAX_PHYSICS_STEP_S))
-                last_physics = t
+            if sim is not None:
+                sim.catch_up(clock())
             if window is not None:
                 view = camera.take_view()
                 if view is not None or now >= next_poll:
@@ -357,6 +391,7 @@ def _tick_until_stopped(loop: TeleopLoop, camera: _CameraThread, lock: threading
             reason = camera.ended or ("camera thread failed" if camera.error is not None else "stop requested")
     finally:
         stats.duration_s = clock() - start
+        stats.physics_dropped_s = sim.dropped_s if sim is not None else 0.0
     return reason
 
 
