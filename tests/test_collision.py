@@ -143,10 +143,34 @@ def test_is_valid_agrees_with_check(clean: CollisionChecker) -> None:
     assert 0.2 < np.mean(fast) < 0.95  # both kinds occur
 
 
+@pytest.mark.parametrize("self_margin", [None, 0.004, 0.02])
+def test_is_valid_agrees_with_check_near_things_and_with_own_margins(self_margin: float | None) -> None:
+    """The lean model's yes/no (contacts from the margins on) against the full check, where it is hardest: many
+    configurations near obstacles and near the arm's own links, both jaw openings, an object excluded."""
+    checker = CollisionChecker("tabletop", margin_m=0.012, self_margin_m=self_margin, report_distance_m=0.06)
+    rng = np.random.default_rng(7)
+    near = []
+    for q in _random_q(rng, 4000):
+        report = checker.check(q, 0.0)
+        if math.isfinite(report.min_distance_m) and report.min_distance_m < 0.04:
+            near.append(q)
+    assert len(near) > 500
+    for jaw, excluded in ((0.0, ()), (1.0, ()), (0.0, ("cup",))):
+        checker.set_excluded_objects(excluded)
+        fast = [checker.is_valid(q, jaw) for q in near]
+        full = [checker.check(q, jaw).ok for q in near]
+        assert fast == full
+        assert 0.1 < np.mean(fast) < 0.9  # both kinds occur
+
+
 def test_bad_configurations_are_rejected_with_a_reason(clean: CollisionChecker) -> None:
     nan = clean.check([math.nan, 0, 0, 0, 0, 0], 0.0)
     assert not nan.ok and "non-finite" in nan.reason and math.isnan(nan.min_distance_m)
     assert not clean.is_valid(np.array([math.inf, 0, 0, 0, 0, 0]), 0.0)
+    assert not clean.is_valid(np.array([math.nan, 0, 0, 0, 0, 0]), 0.0)
+    assert not clean.is_valid(READY_Q_RAD, math.nan)
+    assert not clean.is_valid([0.0, 1.0, 1.0, 0.0, 0.0, 0.0], 0.0)  # sh1 above its limit
+    assert clean.is_valid(list(READY_Q_RAD), 0.0) == clean.is_valid(np.asarray(READY_Q_RAD, dtype=np.float32), 0.0)
     assert not clean.check(READY_Q_RAD, math.nan).ok
     limits = clean.check([0.0, 1.0, 1.0, 0.0, 0.0, 0.0], 0.0)  # sh1 above its 0.52 rad limit
     assert not limits.ok and "sh1" in limits.reason

@@ -283,3 +283,78 @@ def test_step_validates_its_inputs(ik: CollisionAwareIK) -> None:
         ik.step(READY_Q_RAD, 0.0, target, "sideways")
     with pytest.raises(InvalidInputError):
         ik.step([0.0] * 5, 0.0, target)
+
+
+# ---- the lean QP and the collision rows against their references ------------------------------------------
+
+def _near_obstacle_configs(ik: CollisionAwareIK, n: int, seed: int) -> list[np.ndarray]:
+    """Random configurations with at least one constrained pair (the rows the tests below compare)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        q = np.clip(np.asarray(READY_Q_RAD) + rng.normal(0.0, 0.6, 6), ARM_LOWER_RAD, ARM_UPPER_RAD)
+        ik._load(q, 0.0)
+        ik.collision_limit.prepare(ik.configuration.data)
+        if ik.collision_limit.rows:
+            out.append(q)
+    return out
+
+
+def test_collision_rows_match_per_contact_mj_jac(ik: CollisionAwareIK) -> None:
+    """The rows built from one Jacobian per body equal n . (J1(p1) - J2(p2)) from mj_jac at every witness point."""
+    col, lim = ik.collision, ik.collision_limit
+    model, data = col.model, ik.configuration.data
+    jac = np.zeros((3, model.nv))
+    mj_jac = col._mujoco.mj_jac
+    rows = 0
+    for q in _near_obstacle_configs(ik, 40, seed=5):
+        ik._load(q, 0.3)
+        lim.prepare(data)
+        G, _ = lim.inequalities()
+        idx = np.flatnonzero(data.contact.dist[:data.ncon] < col.contact_distance_m)
+        assert len(idx) == lim.rows
+        for row, i in zip(G, idx, strict=True):
+            c = data.contact[int(i)]
+            nrm, half = c.frame[:3], 0.5 * c.dist * c.frame[:3]
+            want = np.zeros(model.nv)
+            for g, point, sign in ((c.geom[1], c.pos + half, -1.0), (c.geom[0], c.pos - half, 1.0)):
+                if not col.body_static[g]:
+                    mj_jac(model, data, jac, None, point, int(col.geom_body[g]))
+                    want += sign * (nrm @ jac)
+            want[col.jaw_dofadr] = 0.0
+            np.testing.assert_allclose(row, want, atol=1e-10)
+            rows += 1
+    assert rows > 100
+
+
+def test_lean_qp_matches_mink_solve_ik(ik: CollisionAwareIK) -> None:
+    """The QP the IK hands to DAQP directly gives mink.solve_ik's step for the same tasks and limits."""
+    import mink
+
+    rng = np.random.default_rng(11)
+    lim = ik.collision_limit
+    compared = 0
+    for q in _near_obstacle_configs(ik, 30, seed=6):
+        ik._load(q, 0.0)
+        lim.measured_minima = None
+        lim.prepare(ik.configuration.data)
+        rot, p = ik.hand_rt(q)
+        ik._load(q, 0.0)
+        ik._set_target((rot, p + rng.normal(0.0, 0.01, 3)), "position_roll")
+        ik.posture_task.set_target(ik._posture_q)
+        ik.accel_limit.dq_prev = rng.normal(0.0, 0.2, 6) * SPEED * DT
+        ik._speed_limit.scale = float(rng.uniform(0.25, 1.0))
+        for accel in (True, False):
+            limits = [ik._position_limit, ik._speed_limit, lim] + ([ik.accel_limit] if accel else [])
+            try:
+                v = mink.solve_ik(ik.configuration, [ik.frame_task, ik.posture_task], DT, "daqp",
+                                  damping=CFG.ik_damping, limits=limits)
+                want = np.asarray(v) * DT
+            except mink.NoSolutionFound:
+                want = None
+            got = ik._solve(ik._objective(), DT, accel=accel, collisions=True)
+            assert (got is None) == (want is None)
+            if got is not None:
+                np.testing.assert_allclose(got, want, atol=1e-7)
+                compared += 1
+    assert compared > 40

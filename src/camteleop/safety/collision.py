@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +42,10 @@ from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec, build_xml, get_sce
 from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M, COLLISION_BITS
 
 log = logging.getLogger(__name__)
+
+_ARM_SHAPE = (NUM_ARM_JOINTS,)
+#: Smallest MuJoCo margin of the checker's lean model (it needs a positive one); closer contacts are judged exactly.
+_MIN_CONTACT_M = 1e-4
 
 _MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
 _MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
@@ -69,6 +74,7 @@ class CollisionModel:
         scene: A registered scene name or a :class:`SceneSpec` (the same one the simulation uses).
         contact_distance_m: Pairs closer than this generate contacts (MuJoCo geom margin), metres.
         proxies: Add sphere proxies at the ends of the arm and gripper capsules (for the IK).
+        self_contact_distance_m: The same for the arm's own link pairs (default: ``contact_distance_m``), metres.
 
     Raises:
         ConfigError: Unknown scene.
@@ -77,13 +83,16 @@ class CollisionModel:
     """
 
     def __init__(self, scene: str | SceneSpec = DEFAULT_SCENE, *, contact_distance_m: float = 0.05,
-                 proxies: bool = False) -> None:
-        if not (math.isfinite(contact_distance_m) and 0.0 < contact_distance_m <= 1.0):
-            raise InvalidInputError(f"contact_distance_m must be in (0, 1] m, got {contact_distance_m}")
+                 proxies: bool = False, self_contact_distance_m: float | None = None) -> None:
+        self_distance = contact_distance_m if self_contact_distance_m is None else self_contact_distance_m
+        for name, value in (("contact_distance_m", contact_distance_m), ("self_contact_distance_m", self_distance)):
+            if not (math.isfinite(value) and 0.0 < value <= 1.0):
+                raise InvalidInputError(f"{name} must be in (0, 1] m, got {value}")
         mujoco = import_mujoco()
         self._mujoco = mujoco
         self.scene: SceneSpec = get_scene(scene) if isinstance(scene, str) else scene
         self.contact_distance_m = float(contact_distance_m)
+        self.self_contact_distance_m = float(self_distance)
         self.model: Any = self._compile(mujoco, proxies)
         self.data: Any = mujoco.MjData(self.model)
         m = self.model
@@ -148,7 +157,7 @@ class CollisionModel:
                                          contype=geom.contype, conaffinity=geom.conaffinity, margin=margin,
                                          group=5, density=0.0)
         for name1, name2 in ARM_SELF_COLLISION_PAIRS:
-            spec.add_pair(geomname1=name1, geomname2=name2, margin=margin, gap=0.0)
+            spec.add_pair(geomname1=name1, geomname2=name2, margin=self.self_contact_distance_m, gap=0.0)
         return spec.compile()
 
     # ---- scene state -----------------------------------------------------------------------------------
@@ -273,17 +282,25 @@ class CollisionChecker:
         self.self_margin_m = float(self_margin)
         self.report_distance_m = float(report_distance_m)
         self.collision = CollisionModel(scene, contact_distance_m=report_distance_m, proxies=False)
-        # A second model whose contacts start at the margin: the yes/no check skips the narrowphase of every
-        # pair that is merely near (the planner calls it thousands of times per plan).
-        self._fast = CollisionModel(self.collision.scene, contact_distance_m=max(margin_m, self_margin, 1e-4),
-                                    proxies=False)
+        # A second model whose contacts start at the margins (the environment's on the geoms, the arm's own on
+        # its link pairs): the yes/no check skips the narrowphase of every pair that is merely near, and a
+        # configuration without a single contact is clear (the planner calls it thousands of times per plan).
+        self._fast = CollisionModel(self.collision.scene, contact_distance_m=max(margin_m, _MIN_CONTACT_M),
+                                    self_contact_distance_m=max(self_margin, _MIN_CONTACT_M), proxies=False)
         self._fast_data = self._fast.data
         self._lower = self.collision.model.jnt_range[self.collision.arm_qadr, 0].copy()
         self._upper = self.collision.model.jnt_range[self.collision.arm_qadr, 1].copy()
         self._lower_tol, self._upper_tol = self._lower - 1e-9, self._upper + 1e-9
+        # Python floats: six comparisons in Python cost less than the numpy calls for a (6,) array.
+        self._lower_list, self._upper_list = self._lower_tol.tolist(), self._upper_tol.tolist()
         self._model = self.collision.model
         self._fast_model = self._fast.model
+        self._fast_qpos_arm = self._fast_data.qpos[self._fast._arm_q]  # a view when the arm joints are contiguous
+        if not np.shares_memory(self._fast_qpos_arm, self._fast_data.qpos):
+            self._fast_qpos_arm = None
+        self._fast_jaw = math.nan  # jaw opening the fast model has (NaN: not set)
         self._mj_collision = self.collision._mujoco.mj_collision
+        self._mj_kinematics = self.collision._mujoco.mj_kinematics
         self.checks = 0
 
     @property
@@ -326,15 +343,32 @@ class CollisionChecker:
         return self._worst_contact()[0]
 
     def is_valid(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> bool:
-        """Fast verdict (the planner's validity checker): finite, within limits, clear by the margin."""
-        q = q_arm_rad if isinstance(q_arm_rad, np.ndarray) and q_arm_rad.shape == (6,) else arm_vector(q_arm_rad)
-        if not (self._within_limits(q) and math.isfinite(jaw_open_fraction)):
+        """Fast verdict (the planner's validity checker): finite, within limits, clear by the margin.
+
+        The same verdict as :meth:`check`'s ``ok``, from the lean model whose contacts start at the margins.
+        """
+        q = (q_arm_rad if type(q_arm_rad) is np.ndarray and q_arm_rad.shape == _ARM_SHAPE
+             and q_arm_rad.dtype == np.float64 else arm_vector(q_arm_rad))
+        v = q.tolist()
+        # False for NaN too (comparisons with NaN are False).
+        if not (all(map(operator.le, self._lower_list, v)) and all(map(operator.le, v, self._upper_list))
+                and math.isfinite(jaw_open_fraction)):
             return False
         self.checks += 1
         d = self._fast_data
-        self._fast.set_configuration(q, jaw_open_fraction)
-        self._mj_collision(self._fast_model, d)
+        if self._fast_qpos_arm is None:
+            d.qpos[self._fast.arm_qadr] = q
+        else:
+            np.copyto(self._fast_qpos_arm, q)
+        if jaw_open_fraction != self._fast_jaw:
+            d.qpos[self._fast.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
+            self._fast_jaw = jaw_open_fraction
+        model = self._fast_model
+        self._mj_kinematics(model, d)
+        self._mj_collision(model, d)
         n = d.ncon
+        # Every contact of the lean model is within its margin or at it (MuJoCo reports dist <= margin): judge
+        # the few there are exactly, like check() does.
         return n == 0 or float(self._slack(d.contact, n).min()) >= 0.0
 
     def check(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> CollisionReport:

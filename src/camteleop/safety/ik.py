@@ -42,9 +42,19 @@ from camteleop.safety.collision import CollisionModel, arm_vector
 
 log = logging.getLogger(__name__)
 
+#: Gain of the joint position limit: a step closes at most this share of the distance to a joint limit.
+POSITION_LIMIT_GAIN = 0.95
+#: DAQP reads bounds of this magnitude as infinite.
+_QP_INF = 1e30
+
 #: A pose as (rotation 3x3, position 3) arrays: the per-tick path avoids building validated :class:`Pose` objects.
 RT = tuple[NDArray[np.float64], NDArray[np.float64]]
 TRACKING_MODES = ("position", "position_roll", "full")
+_NO_KEYS = np.zeros(0, np.int64)
+_NO_FLOATS = np.zeros(0)
+_NO_INDEX = np.zeros(0, np.intp)
+for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX):
+    _empty.setflags(write=False)
 
 
 def _import_mink() -> Any:
@@ -154,7 +164,8 @@ class CollisionLimit:
         self.max_lag_offset_m = float(max_lag_offset_m)
         self.max_push_m = float(max_push_m)
         self._nv = int(collision.model.nv)
-        self._jac = np.zeros((3, self._nv))
+        #: Per body: translational and rotational Jacobian of its origin (rows 0-2, 3-5), filled on demand.
+        self._body_jac = np.zeros((int(collision.model.nbody), 6, self._nv))
         self._jaw_dof = collision.jaw_dofadr
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
@@ -178,19 +189,26 @@ class CollisionLimit:
         """Constraint rows of the last :meth:`prepare`."""
         return int(self._gap.shape[0])
 
-    def _contacts(self, data: Any) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], Any]:
-        """Collide ``data``; return the contacts within the detection distance: pair keys, distances, margins, mask."""
+    def _contacts(self, data: Any) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+                                            NDArray[np.intp]]:
+        """Collide ``data``; return the contacts within the detection distance.
+
+        Returns:
+            Pair keys, distances, margins, and the contacts' indices in ``data.contact``.
+        """
         col = self.collision
         n = col.collide(data)
         if n == 0:
-            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), None
-        geoms = data.contact.geom[:n]
-        dist = data.contact.dist[:n].copy()
-        keep = dist < col.contact_distance_m
-        g = geoms[keep]
-        lo, hi = np.minimum(g[:, 0], g[:, 1]), np.maximum(g[:, 0], g[:, 1])
-        both = col.geom_moving[g[:, 0]] & col.geom_moving[g[:, 1]]
-        return (lo * self._ngeom + hi, dist[keep], np.where(both, self.self_margin_m, self.margin_m), keep)
+            return _NO_KEYS, _NO_FLOATS, _NO_FLOATS, _NO_INDEX
+        contacts = data.contact
+        dist = contacts.dist[:n]
+        idx = np.flatnonzero(dist < col.contact_distance_m)
+        g = contacts.geom[idx]
+        dist = dist[idx]  # a copy: the next collide overwrites data.contact
+        g1, g2 = g[:, 0], g[:, 1]
+        moving = col.geom_moving
+        return (np.minimum(g1, g2) * self._ngeom + np.maximum(g1, g2), dist,
+                np.where(moving[g1] & moving[g2], self.self_margin_m, self.margin_m), idx)
 
     @staticmethod
     def _pair_minima(keys: NDArray[np.int64], dist: NDArray[np.float64]) -> dict[int, float]:
@@ -209,15 +227,14 @@ class CollisionLimit:
     def prepare(self, data: Any) -> None:
         """Collide ``data`` (kinematics current) and build one row per contact closer than the detection distance."""
         col = self.collision
-        model = col.model
-        keys, dist, margins, keep = self._contacts(data)
+        keys, dist, margins, idx = self._contacts(data)
         measured = self.measured_minima
         above = self._measured_above if measured is not None else math.inf
         self.min_distance_m, self.closest = col.contact_distance_m, None
         self.lag_offsets = {}
         n = len(dist)
         if n == 0:
-            self._G, self._gap = np.zeros((0, self._nv)), np.zeros(0)
+            self._G, self._gap = np.zeros((0, self._nv)), _NO_FLOATS
             self.clearance_above_margin_m = above
             return
         if measured:
@@ -228,42 +245,67 @@ class CollisionLimit:
             margins = margins + np.array([self.lag_offsets.get(k, 0.0) for k in keys.tolist()])
         gap = dist - margins
         contacts = data.contact
-        ncon = len(keep)
-        geoms = contacts.geom[:ncon][keep].tolist()
-        pos, normal = contacts.pos[:ncon][keep], contacts.frame[:ncon, :3][keep]
-        G = np.zeros((n, self._nv))
-        jac = self._jac
-        mj_jac = self._mujoco.mj_jac
-        static, bodies = col.body_static, col.geom_body
-        for i in range(n):
-            g1, g2 = geoms[i]
-            nrm = normal[i]
-            half = 0.5 * dist[i] * nrm
-            # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2.
-            if not static[g2]:
-                mj_jac(model, data, jac, None, pos[i] + half, int(bodies[g2]))
-                G[i] -= nrm @ jac
-            if not static[g1]:
-                mj_jac(model, data, jac, None, pos[i] - half, int(bodies[g1]))
-                G[i] += nrm @ jac
+        geoms = contacts.geom[idx]
+        normal = contacts.frame[idx, :3]
+        half = (0.5 * dist)[:, None] * normal
+        pos = contacts.pos[idx]
+        # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2 and p1, p2 the witness
+        # points on either side of the contact midpoint; the row bounds -d'(q) dq, so both sides in one pass:
+        # row = n . J1(p1) + (-n) . J2(p2).
+        both = self._rows(data, np.concatenate((geoms[:, 0], geoms[:, 1])),
+                          np.concatenate((pos - half, pos + half)), np.concatenate((normal, -normal)))
+        G = both[:n] + both[n:]
         G[:, self._jaw_dof] = 0.0  # the jaw is not an IK variable
         self._G, self._gap = G, gap
         i_min = int(np.argmin(dist))
         self.min_distance_m = float(dist[i_min])
-        self.closest = col.pair_name(*geoms[i_min])
+        self.closest = col.pair_name(int(geoms[i_min, 0]), int(geoms[i_min, 1]))
         self.clearance_above_margin_m = min(above, float(gap.min()))
 
-    def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
-        """The prepared rows (``dt`` unused: the bounds are displacements, whatever the rate)."""
-        del configuration, dt
-        mink = _import_mink()
-        if self.rows == 0:
-            return mink.Constraint()
+    def _rows(self, data: Any, geoms: NDArray[np.int32], points_world: NDArray[np.float64],
+              normals: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``n . J(p)`` per contact point ``p`` fixed to a geom's body (zero rows for static bodies).
+
+        One ``mj_jacBody`` per distinct body instead of one ``mj_jac`` per point: a point ``p`` on body ``b``
+        moves with ``v_b + w_b x (p - x_b)``, so ``n . J(p) = n . Jp_b + ((p - x_b) x n) . Jr_b``.
+        """
+        col = self.collision
+        out = np.zeros((len(geoms), self._nv))
+        sel = np.flatnonzero(~col.body_static[geoms])
+        if len(sel) == 0:
+            return out
+        bodies = col.geom_body[geoms[sel]]
+        jac = self._body_jac
+        model, jac_body = col.model, self._mujoco.mj_jacBody
+        for b in set(bodies.tolist()):
+            jac_body(model, data, jac[b, :3], jac[b, 3:], b)
+        n = normals[sel]
+        r = points_world[sel] - data.xpos[bodies]
+        # [n, r x n] . [Jp; Jr] (np.cross costs more than the rest of the row build at these sizes).
+        coeff = np.empty((len(sel), 1, 6))
+        coeff[:, 0, :3] = n
+        coeff[:, 0, 3] = r[:, 1] * n[:, 2] - r[:, 2] * n[:, 1]
+        coeff[:, 0, 4] = r[:, 2] * n[:, 0] - r[:, 0] * n[:, 2]
+        coeff[:, 0, 5] = r[:, 0] * n[:, 1] - r[:, 1] * n[:, 0]
+        out[sel] = (coeff @ jac[bodies])[:, 0]
+        return out
+
+    def inequalities(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The prepared rows as ``(G, h)`` with ``G dq <= h``."""
         h = self.gain * self._gap
         # Inside the margin the bound turns negative: move apart by a share of the deficit (at most max_push_m
         # per step), unless pushing is off (the retry when the pushes conflict).
         h = np.maximum(h, -self.max_push_m) if self.push else np.maximum(h, 0.0)
-        return mink.Constraint(G=self._G, h=h)
+        return self._G, h
+
+    def compute_qp_inequalities(self, configuration: Any, dt: float) -> Any:
+        """The prepared rows as a mink constraint (``dt`` unused: the bounds are displacements, whatever the rate)."""
+        del configuration, dt
+        mink = _import_mink()
+        if self.rows == 0:
+            return mink.Constraint()
+        G, h = self.inequalities()
+        return mink.Constraint(G=G, h=h)
 
 
 class SpeedLimit:
@@ -345,13 +387,12 @@ class CollisionAwareIK:
         mink = _import_mink()
         _register_limits()
         try:
-            import qpsolvers
+            import daqp
         except ImportError as exc:
-            raise DependencyError(f"qpsolvers is not available ({exc}); install it with: "
+            raise DependencyError(f"the daqp QP solver is not available ({exc}); install it with: "
                                   "pip install 'qpsolvers[daqp]'") from exc
-        if "daqp" not in qpsolvers.available_solvers:
-            raise DependencyError("the daqp QP solver is not installed; install it with: pip install 'qpsolvers[daqp]'")
         self._mink = mink
+        self._daqp_solve = daqp.solve
         self.config = config if config is not None else SafetyConfig()
         cfg = self.config
         self.dt_s = 1.0 / cfg.rate_hz
@@ -369,7 +410,9 @@ class CollisionAwareIK:
         self.collision_limit = CollisionLimit(col, cfg.collision_margin_m, cfg.self_collision_margin_m,
                                               cfg.collision_gain)
         self.accel_limit = AccelerationLimit(int(model.nv), col.arm_dofadr, cfg.joint_accel_limits_rad_s2)
-        self._position_limit = mink.ConfigurationLimit(model, gain=0.95)
+        #: mink's joint position limit, the reference of the box the QP below builds itself (tests compare them).
+        self._position_limit = mink.ConfigurationLimit(model, gain=POSITION_LIMIT_GAIN)
+        self._init_box(model)
         self._speed_limit = SpeedLimit(int(model.nv), col.arm_dofadr, cfg.joint_speed_limits_rad_s)
         #: Share of full speed of the last step (slower near obstacles, see :meth:`speed_scale`).
         self.last_speed_scale = 1.0
@@ -378,6 +421,23 @@ class CollisionAwareIK:
         self.speed_limits_rad_s = np.asarray(cfg.joint_speed_limits_rad_s, dtype=np.float64)
 
     # ---- helpers ---------------------------------------------------------------------------------------
+
+    def _init_box(self, model: Any) -> None:
+        """Index arrays of the joint position box (mink's ConfigurationLimit for hinge and slide joints)."""
+        mujoco = self.collision._mujoco
+        limited = [j for j in range(model.njnt) if model.jnt_limited[j]]
+        for j in limited:
+            if int(model.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                raise InvalidInputError(f"the IK's QP supports limited hinge and slide joints only, joint {j} is "
+                                        f"of type {int(model.jnt_type[j])}")
+        self._box_qadr = np.asarray(model.jnt_qposadr[limited], dtype=np.intp)
+        self._box_dof = np.asarray(model.jnt_dofadr[limited], dtype=np.intp)
+        self._box_lower = np.asarray(model.jnt_range[limited, 0], dtype=np.float64)
+        self._box_upper = np.asarray(model.jnt_range[limited, 1], dtype=np.float64)
+        nv = int(model.nv)
+        self._free_lb, self._free_ub = np.full(nv, -_QP_INF), np.full(nv, _QP_INF)
+        self._no_rows = np.zeros((0, nv))
+        self._senses = [np.zeros(nv, dtype=np.intc)]  # by constraint count, grown on demand
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
@@ -411,14 +471,52 @@ class CollisionAwareIK:
         self.frame_task.set_target(self._se3.from_rotation_and_translation(
             self._so3.from_matrix(np.ascontiguousarray(rot)), p_body + self._world_from_body))
 
-    def _solve(self, limits: list[Any], dt: float) -> NDArray[np.float64] | None:
-        mink = self._mink
-        try:
-            v = mink.solve_ik(self.configuration, [self.frame_task, self.posture_task], dt, solver="daqp",
-                              damping=self.config.ik_damping, limits=limits)
-        except mink.NoSolutionFound:
+    def _objective(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The QP's ``(H, c)`` from mink's task residuals, assembled as mink's ``solve_ik`` does."""
+        cfg = self.configuration
+        w_frame, e_frame, mu_frame = self.frame_task.compute_qp_residual(cfg)
+        w_posture, e_posture, mu_posture = self.posture_task.compute_qp_residual(cfg)
+        W = np.vstack((w_frame, w_posture))
+        H = W.T @ W
+        H.flat[:: H.shape[0] + 1] += self.config.ik_damping + mu_frame + mu_posture
+        return H, -(np.concatenate((e_frame, e_posture)) @ W)
+
+    def _box(self, dt: float, accel: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Lower and upper displacement bounds per dof: the position, speed and (optionally) acceleration boxes."""
+        lb, ub = self._free_lb.copy(), self._free_ub.copy()
+        q = self.configuration.data.qpos[self._box_qadr]
+        lb[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_lower - q)
+        ub[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_upper - q)
+        arm = self.collision.arm_dofadr
+        lo, hi = self._speed_limit.bounds(dt)
+        if accel:
+            lo_a, hi_a = self.accel_limit.bounds(dt)
+            lo, hi = np.maximum(lo, lo_a), np.minimum(hi, hi_a)
+        lb[arm], ub[arm] = np.maximum(lb[arm], lo), np.minimum(ub[arm], hi)
+        return lb, ub
+
+    def _solve(self, objective: tuple[NDArray[np.float64], NDArray[np.float64]], dt: float, *, accel: bool,
+               collisions: bool) -> NDArray[np.float64] | None:
+        """One QP in the displacement ``dq`` (all dofs); None when infeasible or not finite.
+
+        The boxes go to DAQP as simple bounds, the prepared collision rows (if ``collisions``) as general rows: the
+        same problem mink's ``solve_ik`` hands to DAQP through qpsolvers (the boxes there are rows of G; the
+        intersection of boxes is the same set), without rebuilding it per limit in Python.
+        """
+        H, c = objective
+        lb, ub = self._box(dt, accel)
+        if collisions and self.collision_limit.rows:
+            A, h = self.collision_limit.inequalities()
+            upper, lower = np.concatenate((ub, h)), np.concatenate((lb, np.full(len(h), -_QP_INF)))
+        else:
+            A, upper, lower = self._no_rows, ub, lb
+        senses = self._senses
+        while len(senses) <= len(upper) - len(ub):
+            senses.append(np.zeros(len(ub) + len(senses), dtype=np.intc))
+        x, _, exitflag, _ = self._daqp_solve(H, c, A, upper, lower, senses[len(upper) - len(ub)])
+        if exitflag <= 0:
             return None
-        dq = np.asarray(v, dtype=np.float64) * dt
+        dq = np.asarray(x, dtype=np.float64)
         if not np.all(np.isfinite(dq)):
             return None
         return dq
@@ -477,16 +575,16 @@ class CollisionAwareIK:
         self.posture_task.set_target(self._posture_q)
         self.accel_limit.dq_prev = (np.zeros(NUM_ARM_JOINTS) if dq_prev_rad is None
                                     else np.asarray(dq_prev_rad, dtype=np.float64).reshape(NUM_ARM_JOINTS))
-        base = [self._position_limit, self._speed_limit, lim]
+        objective = self._objective()
         relaxed = False
         lim.push = True
-        dq = self._solve([*base, self.accel_limit], self.dt_s)
+        dq = self._solve(objective, self.dt_s, accel=True, collisions=True)
         if dq is None:  # emergency: brake harder than the acceleration limit, then stop pushing apart
             relaxed = True
-            dq = self._solve(base, self.dt_s)
+            dq = self._solve(objective, self.dt_s, accel=False, collisions=True)
             if dq is None:
                 lim.push = False
-                dq = self._solve(base, self.dt_s)
+                dq = self._solve(objective, self.dt_s, accel=False, collisions=True)
         if dq is None:
             log.debug("IK: no feasible step (closest %s at %.4f m)", lim.closest, lim.min_distance_m)
             zero = np.zeros(NUM_ARM_JOINTS)
@@ -556,11 +654,9 @@ class CollisionAwareIK:
             self._set_target(body_T_target, mode)
             self._posture_q[col.jaw_qadr] = self._q[col.jaw_qadr]
             self.posture_task.set_target(self._posture_q)
-            limits: list[Any] = [self._position_limit, self._speed_limit]
             if avoid_collisions:
                 self.collision_limit.prepare(self.configuration.data)
-                limits.append(self.collision_limit)
-            dq = self._solve(limits, dt)
+            dq = self._solve(self._objective(), dt, accel=False, collisions=avoid_collisions)
             if dq is None or float(np.max(np.abs(dq))) < 1e-7:
                 break
             q = q + dq[col.arm_dofadr]
