@@ -8,6 +8,8 @@ object and closes the fist, and the robot's grasp routine does the rest.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from camteleop.autonomy.grasp import OBJECT_MODELS, plan_topdown_grasp, shoulder_yaw_rad
@@ -20,7 +22,14 @@ from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
-RELEASE_HEIGHT_M = 0.05  # hand height above the box floor's frame when releasing
+RELEASE_GAP_M = 0.03  # the held object's bottom above the box floor when the operator opens the hand
+#: Where in the box each object goes, along the box's x axis from its centre (metres): an object released on
+#: top of one already there tips over and is thrown out.
+BOX_SLOTS_M = (0.10, -0.04)
+#: Room a person leaves between the fixed jaw and the object when aiming by hand (the routine leaves
+#: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
+#: neck stops on it.
+MANUAL_JAW_CLEARANCE_M = 0.02
 
 G = Gesture
 
@@ -31,22 +40,29 @@ def _object_top_body(scene: SceneSpec, name: str) -> np.ndarray:
     return np.array([obj.pos_m[0], obj.pos_m[1], obj.pos_m[2] + top - BODY_HEIGHT_M])
 
 
-def _box_body(scene: SceneSpec) -> np.ndarray:
+def _box_floor_body(scene: SceneSpec) -> np.ndarray:
+    """The centre of the storage box's floor surface, body frame."""
     box = next(o for o in scene.obstacles if o.kind == "storage_box")
-    return np.array([box.pos_m[0], box.pos_m[1], box.pos_m[2] - BODY_HEIGHT_M])
+    floor = next(s for s in box.shapes if s.part == "floor")
+    return np.array([box.pos_m[0], box.pos_m[1], box.pos_m[2] + floor.pos_m[2] + floor.size[2] - BODY_HEIGHT_M])
 
 
-def _carry_to_box(scene: SceneSpec, p_from: np.ndarray, yaw_from: float, gesture: Gesture) -> list[Phase]:
-    """Lift, go around the other objects to the box, release there."""
-    box = _box_body(scene)
-    up = np.array([p_from[0], p_from[1], CARRY_HEIGHT_M])
-    via = np.array([0.5 * (p_from[0] + box[0]) - 0.05, 0.5 * (p_from[1] + box[1]), CARRY_HEIGHT_M])
+def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
+                  slot: int) -> list[Phase]:
+    """Lift, go around the other objects to the box, lower the object nearly to its floor and let go.
+
+    The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
+    """
+    box = _box_floor_body(scene) + np.array([BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0, 0.0])
+    hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
+    up = np.array([p_grasp[0], p_grasp[1], CARRY_HEIGHT_M])
+    via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
-    release = np.array([box[0], box[1], RELEASE_HEIGHT_M])
+    release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
     return [
         MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
-        MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.2, correct=False),
+        MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.5, correct=False),
         Show(G.NONE, 0.5, "hand out of view while carrying (the gripper must stay closed)"),
         MoveTo(release, shoulder_yaw_rad(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
         Show(G.OPEN_PALM, 1.0, "release"),
@@ -59,16 +75,16 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
     """One finger for manual mode; for each object: aim above it, descend, fist, carry, open palm."""
     phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.ONE, 1.0, "one finger: manual mode"),
                            MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
-    for name in objects:
-        plan = plan_topdown_grasp(name, _object_top_body(scene, name), OBJECT_MODELS[scene.object(name).label],
-                                  grasp)
+    aim = dataclasses.replace(grasp, jaw_clearance_m=max(grasp.jaw_clearance_m, MANUAL_JAW_CLEARANCE_M))
+    for slot, name in enumerate(objects):
+        plan = plan_topdown_grasp(name, _object_top_body(scene, name), OBJECT_MODELS[scene.object(name).label], aim)
         yaw = shoulder_yaw_rad(plan.body_T_grasp.translation)
         phases += [
             MoveTo(plan.body_T_pregrasp.translation, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8),
             MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.15,
                    hold_s=1.2),
             Show(G.FIST, 1.2, f"fist: close on the {name}"),
-            *_carry_to_box(scene, plan.body_T_grasp.translation, yaw, G.FIST),
+            *_carry_to_box(scene, name, plan.body_T_grasp.translation, yaw, G.FIST, slot),
         ]
     phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
     return phases
@@ -78,14 +94,16 @@ def semi_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) ->
     """Two fingers for semi-autonomous mode; for each object: hand over it, fist, wait, carry, open palm."""
     phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.TWO, 1.0, "two fingers: semi mode"),
                            MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
-    for name in objects:
+    for slot, name in enumerate(objects):
         top = _object_top_body(scene, name)
+        # Where the routine will hold it (the operator has watched it grasp).
+        p_grasp = plan_topdown_grasp(name, top, OBJECT_MODELS[scene.object(name).label], grasp).body_T_grasp.translation
         above = top + np.array([0.0, 0.0, grasp.approach_height_m + 0.12])
         phases += [
             MoveTo(above, shoulder_yaw_rad(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8),
             Show(G.FIST, 0.6, f"fist over the {name}: grasp it"),
             FollowRobot(G.FIST, "the robot grasps; the hand follows"),
-            *_carry_to_box(scene, np.array([top[0], top[1], CARRY_HEIGHT_M]), shoulder_yaw_rad(top), G.FIST),
+            *_carry_to_box(scene, name, p_grasp, shoulder_yaw_rad(top), G.FIST, slot),
         ]
     phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
     return phases
