@@ -414,3 +414,27 @@ def test_counters_add_up_and_serialise(layer: SafetyLayer, robot: SimRobot) -> N
     assert data["commands_rejected"] == c.rejected_collision + c.rejected_nan
     assert data["held_no_command"] == 10 and data["clamped_workspace"] > 0
     assert 0.0 < data["min_clearance_m"] < 1.0
+
+
+def test_rate_limit_rotation_matches_rodrigues() -> None:
+    """The tick's quaternion rate limit and angle give what the rotation-vector formulas give."""
+    from camteleop.geometry import rotvec_from_rotation
+    from camteleop.safety.filter import _distance, _turn_towards
+
+    rng = np.random.default_rng(3)
+    max_angle = 0.02
+    limited = 0
+    for _ in range(2000):
+        cur = rotation_from_rotvec(rng.normal(0.0, 1.5, 3))
+        goal = rotation_from_rotvec(rng.normal(0.0, 1.5, 3)) if rng.random() < 0.7 else \
+            rotation_from_rotvec(rng.normal(0.0, 0.01, 3)) @ cur
+        rv = rotvec_from_rotation(goal @ cur.T)
+        angle = float(np.linalg.norm(rv))
+        want = rotation_from_rotvec(rv * min(1.0, max_angle / angle)) @ cur
+        got, turned = _turn_towards(cur, goal, max_angle)
+        assert turned == (angle > max_angle)
+        limited += turned
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        assert _distance((cur, np.zeros(3)), (goal, np.ones(3)))[1] == pytest.approx(angle, abs=1e-12)
+        assert _distance((cur, np.zeros(3)), (goal, np.ones(3)))[0] == pytest.approx(math.sqrt(3.0))
+    assert 0 < limited < 2000

@@ -67,6 +67,29 @@ def arm_vector(q_arm_rad: ArrayLike, name: str = "q_arm_rad") -> NDArray[np.floa
     return q
 
 
+def trusted_pose(rotation: ArrayLike, translation: ArrayLike) -> Pose:
+    """A :class:`Pose` (copies, read-only) of a known rotation, without :class:`Pose`'s orthonormality test.
+
+    For rotations that are rotations by construction: MuJoCo's frame matrices (built from normalised
+    quaternions) and the rotation of an already validated :class:`Pose`. The test (``allclose`` and a
+    determinant) costs more than the rest of a tick's pose handling. Non-finite values and wrong shapes still
+    raise.
+
+    Raises:
+        InvalidInputError: Not a 3x3 rotation and a 3-vector, or not finite.
+    """
+    r = np.array(rotation, dtype=np.float64)
+    t = np.array(translation, dtype=np.float64).reshape(-1)
+    if r.shape != (3, 3) or t.shape != (3,) or not all(map(math.isfinite, r.ravel().tolist() + t.tolist())):
+        raise InvalidInputError(f"a kinematic pose needs a finite 3x3 rotation and 3-vector, got {r!r}, {t!r}")
+    r.setflags(write=False)
+    t.setflags(write=False)
+    pose = object.__new__(Pose)
+    object.__setattr__(pose, "rotation", r)  # Pose is frozen: the way its own __post_init__ sets fields
+    object.__setattr__(pose, "translation", t)
+    return pose
+
+
 class CollisionModel:
     """A compiled robot + scene model that reports every relevant pair closer than ``contact_distance_m``.
 
@@ -325,9 +348,15 @@ class CollisionChecker:
         n = d.ncon
         if n == 0:
             return self.report_distance_m, -1, True
-        slack = self._slack(d.contact, n)
-        i = int(np.argmin(slack))
-        return min(float(d.contact.dist[:n].min()), self.report_distance_m), i, bool(slack[i] >= 0.0)
+        contact = d.contact
+        if self.self_margin_m == self.margin_m:  # one margin: the closest contact is the one closest to it
+            dist = contact.dist[:n]
+            i = int(dist.argmin())
+            closest = float(dist[i])
+            return min(closest, self.report_distance_m), i, closest >= self.margin_m
+        slack = self._slack(contact, n)
+        i = int(slack.argmin())
+        return min(float(contact.dist[:n].min()), self.report_distance_m), i, bool(slack[i] >= 0.0)
 
     def _within_limits(self, q: NDArray[np.float64]) -> bool:
         # False for NaN too (comparisons with NaN are False).
@@ -374,9 +403,10 @@ class CollisionChecker:
     def check(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> CollisionReport:
         """Full verdict with the closest pair and the reason for a rejection."""
         q = arm_vector(q_arm_rad)
-        if not (np.all(np.isfinite(q)) and math.isfinite(jaw_open_fraction)):
-            return CollisionReport(False, math.nan, None, f"non-finite joints {q.tolist()}")
-        if not self._within_limits(q):
+        v = q.tolist()
+        if not (all(map(math.isfinite, v)) and math.isfinite(jaw_open_fraction)):
+            return CollisionReport(False, math.nan, None, f"non-finite joints {v}")
+        if not (all(map(operator.le, self._lower_list, v)) and all(map(operator.le, v, self._upper_list))):
             names = [n for n, v, lo, hi in zip(ARM_JOINT_NAMES, q, self._lower, self._upper, strict=True)
                      if not lo - 1e-9 <= v <= hi + 1e-9]
             return CollisionReport(False, math.nan, None, f"outside the joint limits: {names}")
@@ -444,4 +474,5 @@ __all__ = [
     "CollisionModel",
     "CollisionReport",
     "arm_vector",
+    "trusted_pose",
 ]

@@ -39,7 +39,8 @@ from numpy.typing import NDArray
 
 from camteleop.config import SafetyConfig
 from camteleop.errors import InvalidInputError
-from camteleop.geometry import Pose, rotation_from_rotvec, rotvec_from_rotation
+from camteleop.geometry import Pose
+from camteleop.mjrender import import_mujoco
 from camteleop.robots.base import (
     ARM_LOWER_RAD,
     ARM_UPPER_RAD,
@@ -52,7 +53,7 @@ from camteleop.robots.base import (
 )
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.sim import READY_Q_RAD
-from camteleop.safety.collision import CollisionChecker, CollisionReport
+from camteleop.safety.collision import CollisionChecker, CollisionReport, trusted_pose
 from camteleop.safety.ik import RT, CollisionAwareIK
 from camteleop.safety.planner import JointPlanner, JointTrajectory
 from camteleop.safety.workspace import Workspace
@@ -233,8 +234,8 @@ class _State:
 
 def _finite_pose(pose: Any) -> bool:
     try:
-        return bool(np.all(np.isfinite(np.asarray(pose.rotation, dtype=np.float64)))
-                    and np.all(np.isfinite(np.asarray(pose.translation, dtype=np.float64))))
+        return bool(np.isfinite(np.asarray(pose.rotation, dtype=np.float64)).all()
+                    and np.isfinite(np.asarray(pose.translation, dtype=np.float64)).all())
     except (TypeError, ValueError, AttributeError):
         return False
 
@@ -243,9 +244,42 @@ def _rt(pose: Pose) -> RT:
     return pose.rotation, pose.translation
 
 
+def _quat_wxyz(rotation: NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """Unit quaternion (w >= 0) of a rotation matrix.
+
+    MuJoCo's mju_mat2Quat (C): numpy's small-array calls cost more per tick than the arithmetic.
+    """
+    quat = np.empty(4)
+    import_mujoco().mju_mat2Quat(quat, np.ascontiguousarray(rotation, dtype=np.float64).reshape(9))
+    w, x, y, z = quat.tolist()
+    return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
+
+
+def _quat_angle_rad(w: float, x: float, y: float, z: float) -> float:
+    """Rotation angle in [0, pi] of a unit quaternion with w >= 0 (the norm of its rotation vector)."""
+    return 2.0 * math.atan2(math.hypot(x, y, z), w)
+
+
+def _turn_towards(r_from: NDArray[np.float64], r_to: NDArray[np.float64],
+                  max_angle_rad: float) -> tuple[NDArray[np.float64], bool]:
+    """``r_to``, or ``r_from`` turned towards it about the same axis by ``max_angle_rad`` if it is further.
+
+    Returns:
+        The rotation, and whether it was limited.
+    """
+    w, x, y, z = _quat_wxyz(r_to @ r_from.T)  # the rotation from r_from to r_to, world frame
+    if _quat_angle_rad(w, x, y, z) <= max_angle_rad:
+        return r_to, False
+    k = math.sin(0.5 * max_angle_rad) / math.hypot(x, y, z)
+    mat = np.empty(9)
+    import_mujoco().mju_quat2Mat(mat, np.array([math.cos(0.5 * max_angle_rad), x * k, y * k, z * k]))
+    return mat.reshape(3, 3) @ r_from, True
+
+
 def _distance(a: RT, b: RT) -> tuple[float, float]:
     """Translation (m) and rotation angle (rad) between two poses."""
-    return (float(np.linalg.norm(a[1] - b[1])), float(np.linalg.norm(rotvec_from_rotation(a[0].T @ b[0]))))
+    dp = a[1] - b[1]
+    return math.sqrt(float(dp @ dp)), _quat_angle_rad(*_quat_wxyz(a[0].T @ b[0]))
 
 
 def _same_target(a: RT, b: RT, tol_m: float = SAME_TARGET_M, tol_rad: float = SAME_TARGET_RAD) -> bool:
@@ -401,7 +435,7 @@ class SafetyLayer:
             return self._finish(SafetyDecision(now_s, "none", None, f"robot unavailable: {exc}",
                                                robot_unavailable=True))
         self._state = state
-        if s.resync or s.q_cmd is None or float(np.max(np.abs(state.q_arm_rad - s.q_cmd))) > RESYNC_RAD:
+        if s.resync or s.q_cmd is None or float(np.abs(state.q_arm_rad - s.q_cmd).max()) > RESYNC_RAD:
             if s.q_cmd is not None and not s.resync:
                 self._log("resync", logging.WARNING, "safety: the arm is %.2f rad from its command; re-seeding "
                           "from the measured joints", float(np.max(np.abs(state.q_arm_rad - s.q_cmd))))
@@ -512,19 +546,15 @@ class SafetyLayer:
         cur_rot, cur_p = s.hand_cmd
         limited = False
         dp = goal.translation - cur_p
-        dist = float(np.linalg.norm(dp))
+        dist = math.sqrt(float(dp @ dp))
         step = speed_m_s * self.dt_s
         if dist > step:
             dp, limited = dp * (step / dist), True
         if mode == "position":
             rot = cur_rot
         else:
-            rv = rotvec_from_rotation(goal.rotation @ cur_rot.T)
-            angle = float(np.linalg.norm(rv))
-            max_angle = self.config.max_angular_speed_rad_s * self.dt_s
-            if angle > max_angle:
-                rv, limited = rv * (max_angle / angle), True
-            rot = rotation_from_rotvec(rv) @ cur_rot
+            rot, turned = _turn_towards(cur_rot, goal.rotation, self.config.max_angular_speed_rad_s * self.dt_s)
+            limited = limited or turned
         return (rot, cur_p + dp), limited
 
     def _follow(self, cmd: ArmCommand, goal: Pose, now_s: float, flags: dict[str, Any]) -> SafetyDecision:
@@ -552,12 +582,12 @@ class SafetyLayer:
                       step.closest, step.min_distance_m * 1000)
             return self._hold(now_s, "IK found no safe step", ik_failed=True, target=goal, **flags)
         q_new = step.q_arm_rad
-        if not np.all(np.isfinite(q_new)):
+        if not np.isfinite(q_new).all():
             self._log("nan", logging.ERROR, "safety: IK returned non-finite joints; holding")
             return self._hold(now_s, "rejected: non-finite joints from the IK", rejected_nan=True, target=goal,
                               **flags)
-        clipped = np.clip(q_new, ARM_LOWER_RAD, ARM_UPPER_RAD)
-        if not np.array_equal(clipped, q_new):
+        clipped = q_new.clip(ARM_LOWER_RAD, ARM_UPPER_RAD)
+        if not (clipped == q_new).all():
             flags["clamped_joint_limits"] = True
             q_new = clipped
         report = self._jaw_ok(q_new, s.gripper, gripper)
@@ -579,7 +609,7 @@ class SafetyLayer:
             flags["clamped_speed"] = True
         clamped = tuple(name for name, key in (("workspace", "clamped_workspace"), ("speed", "clamped_speed"),
                                                ("joint_limits", "clamped_joint_limits")) if flags.get(key))
-        hand_pose = Pose(*hand)
+        hand_pose = trusted_pose(*hand)  # MuJoCo's forward kinematics of the checked joints
         sent, err = self._send(SafeCommand(q_new, gripper, now_s, hand_pose, clamped, cmd.reason or "follow"))
         if sent is None:
             self._log("robot", logging.WARNING, "safety: %s", err)
@@ -688,7 +718,7 @@ class SafetyLayer:
             return self._hold(now_s, f"rejected planned sample: {report.reason}", rejected_collision=True,
                               target=goal, min_clearance_m=report.min_distance_m, **flags)
         hand = self.checker.hand_rt()
-        hand_pose = Pose(*hand)
+        hand_pose = trusted_pose(*hand)  # MuJoCo's forward kinematics of the checked joints
         sent, err = self._send(SafeCommand(q, plan.gripper, now_s, hand_pose, reason="planned move"))
         if sent is None:
             s.plan = None

@@ -222,7 +222,7 @@ class CollisionLimit:
         """Record the per-pair distances of the measured arm (``data`` holds the measured joints' kinematics)."""
         keys, dist, margins, _ = self._contacts(data)
         self.measured_minima = self._pair_minima(keys, dist)
-        self._measured_above = float(np.min(dist - margins)) if len(dist) else math.inf
+        self._measured_above = float((dist - margins).min()) if len(dist) else math.inf
 
     def prepare(self, data: Any) -> None:
         """Collide ``data`` (kinematics current) and build one row per contact closer than the detection distance."""
@@ -416,7 +416,7 @@ class CollisionAwareIK:
         self._speed_limit = SpeedLimit(int(model.nv), col.arm_dofadr, cfg.joint_speed_limits_rad_s)
         #: Share of full speed of the last step (slower near obstacles, see :meth:`speed_scale`).
         self.last_speed_scale = 1.0
-        self._se3, self._so3 = mink.SE3, mink.SO3
+        self._se3 = mink.SE3
         self._world_from_body = np.asarray(WORLD_T_BODY.translation, dtype=np.float64)
         self.speed_limits_rad_s = np.asarray(cfg.joint_speed_limits_rad_s, dtype=np.float64)
 
@@ -425,11 +425,14 @@ class CollisionAwareIK:
     def _init_box(self, model: Any) -> None:
         """Index arrays of the joint position box (mink's ConfigurationLimit for hinge and slide joints)."""
         mujoco = self.collision._mujoco
+        scalar = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+        for j in range(model.njnt):
+            if int(model.jnt_type[j]) not in scalar:
+                raise InvalidInputError(f"the IK's QP supports hinge and slide joints only, joint {j} is of type "
+                                        f"{int(model.jnt_type[j])}")
+        if model.nq != model.nv:
+            raise InvalidInputError(f"the IK's QP needs nq == nv, got {model.nq} and {model.nv}")
         limited = [j for j in range(model.njnt) if model.jnt_limited[j]]
-        for j in limited:
-            if int(model.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
-                raise InvalidInputError(f"the IK's QP supports limited hinge and slide joints only, joint {j} is "
-                                        f"of type {int(model.jnt_type[j])}")
         self._box_qadr = np.asarray(model.jnt_qposadr[limited], dtype=np.intp)
         self._box_dof = np.asarray(model.jnt_dofadr[limited], dtype=np.intp)
         self._box_lower = np.asarray(model.jnt_range[limited, 0], dtype=np.float64)
@@ -438,6 +441,8 @@ class CollisionAwareIK:
         self._free_lb, self._free_ub = np.full(nv, -_QP_INF), np.full(nv, _QP_INF)
         self._no_rows = np.zeros((0, nv))
         self._senses = [np.zeros(nv, dtype=np.intc)]  # by constraint count, grown on demand
+        self._target_wxyz_xyz = np.zeros(7)
+        self._cost_mode: str | None = None  # the tracking mode the frame task's costs are set for
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
@@ -458,28 +463,38 @@ class CollisionAwareIK:
     def _set_target(self, target: Pose | RT, mode: str) -> None:
         cfg = self.config
         rot, p_body = (target.rotation, target.translation) if isinstance(target, Pose) else target
+        if mode not in TRACKING_MODES:
+            raise InvalidInputError(f"unknown tracking mode {mode!r}; choose one of {list(TRACKING_MODES)}")
         if mode == "position":
             # Orientation free: the target keeps the current orientation so the SE(3) error is pure translation.
-            rot = self.configuration.data.site_xmat[self.collision.hand_site].reshape(3, 3)
-            self.frame_task.set_orientation_cost(0.0)
-        elif mode == "position_roll":
-            self.frame_task.set_orientation_cost([cfg.roll_cost, cfg.pitch_yaw_cost, cfg.pitch_yaw_cost])
-        elif mode == "full":
-            self.frame_task.set_orientation_cost(cfg.roll_cost)
-        else:
-            raise InvalidInputError(f"unknown tracking mode {mode!r}; choose one of {list(TRACKING_MODES)}")
-        self.frame_task.set_target(self._se3.from_rotation_and_translation(
-            self._so3.from_matrix(np.ascontiguousarray(rot)), p_body + self._world_from_body))
+            rot = self.configuration.data.site_xmat[self.collision.hand_site]
+        if mode != self._cost_mode:
+            self.frame_task.set_orientation_cost(
+                0.0 if mode == "position" else
+                [cfg.roll_cost, cfg.pitch_yaw_cost, cfg.pitch_yaw_cost] if mode == "position_roll" else cfg.roll_cost)
+            self._cost_mode = mode
+        # What SE3.from_rotation_and_translation(SO3.from_matrix(rot), p) builds, without the two objects.
+        wxyz_xyz = self._target_wxyz_xyz
+        self.collision._mujoco.mju_mat2Quat(wxyz_xyz[:4], np.ascontiguousarray(rot, dtype=np.float64).reshape(9))
+        np.add(p_body, self._world_from_body, out=wxyz_xyz[4:])
+        self.frame_task.set_target(self._se3(wxyz_xyz=wxyz_xyz))
 
     def _objective(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The QP's ``(H, c)`` from mink's task residuals, assembled as mink's ``solve_ik`` does."""
-        cfg = self.configuration
-        w_frame, e_frame, mu_frame = self.frame_task.compute_qp_residual(cfg)
-        w_posture, e_posture, mu_posture = self.posture_task.compute_qp_residual(cfg)
-        W = np.vstack((w_frame, w_posture))
-        H = W.T @ W
-        H.flat[:: H.shape[0] + 1] += self.config.ik_damping + mu_frame + mu_posture
-        return H, -(np.concatenate((e_frame, e_posture)) @ W)
+        """The QP's ``(H, c)``: mink's frame-task residual, and the posture task's in closed form.
+
+        mink's ``solve_ik`` stacks the weighted residuals ``W = [W_frame; W_posture]`` and takes ``H = W^T W``,
+        ``c = -e^T W``, plus the damping and the Levenberg-Marquardt terms on the diagonal. The posture task's
+        Jacobian is the identity (hinge and slide joints, checked at construction) and its error ``q - q*``, so
+        its share is ``diag(cost^2)`` and ``-cost * e_posture``.
+        """
+        w_frame, e_frame, mu_frame = self.frame_task.compute_qp_residual(self.configuration)
+        posture = self.posture_task
+        cost = posture.cost
+        e_posture = cost * (-posture.gain * (self.configuration.data.qpos - posture.target_q))
+        mu_posture = posture.lm_damping * float(e_posture @ e_posture)
+        H = w_frame.T @ w_frame
+        H.flat[:: H.shape[0] + 1] += cost * cost + (self.config.ik_damping + mu_frame + mu_posture)
+        return H, -(e_frame @ w_frame) - e_posture * cost
 
     def _box(self, dt: float, accel: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Lower and upper displacement bounds per dof: the position, speed and (optionally) acceleration boxes."""
@@ -517,7 +532,7 @@ class CollisionAwareIK:
         if exitflag <= 0:
             return None
         dq = np.asarray(x, dtype=np.float64)
-        if not np.all(np.isfinite(dq)):
+        if not np.isfinite(dq).all():
             return None
         return dq
 
@@ -556,14 +571,14 @@ class CollisionAwareIK:
             InvalidInputError: Non-finite joints, a bad mode.
         """
         q = arm_vector(q_arm_rad)
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             raise InvalidInputError(f"IK start joints must be finite, got {q.tolist()}")
         col = self.collision
         lim = self.collision_limit
         lim.measured_minima = None
         if q_measured_rad is not None:
             q_meas = arm_vector(q_measured_rad, "q_measured_rad")
-            if np.all(np.isfinite(q_meas)):
+            if np.isfinite(q_meas).all():
                 jaw = jaw_open_fraction if jaw_measured_fraction is None else jaw_measured_fraction
                 col.set_configuration(q_meas, jaw, self._measured_data)
                 lim.measure(self._measured_data)
@@ -590,9 +605,9 @@ class CollisionAwareIK:
             zero = np.zeros(NUM_ARM_JOINTS)
             return IKStep(q.copy(), zero, lim.min_distance_m, lim.closest, lim.rows, False, relaxed)
         # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly.
-        dq_arm = np.clip(dq[col.arm_dofadr], *self._speed_limit.bounds(self.dt_s))
+        dq_arm = dq[col.arm_dofadr].clip(*self._speed_limit.bounds(self.dt_s))
         if not relaxed:
-            dq_arm = np.clip(dq_arm, *self.accel_limit.bounds(self.dt_s))
+            dq_arm = dq_arm.clip(*self.accel_limit.bounds(self.dt_s))
         return IKStep(q + dq_arm, dq_arm, lim.min_distance_m, lim.closest, lim.rows, True, relaxed)
 
     def solve(self, body_T_target: Pose, q_init_rad: ArrayLike, jaw_open_fraction: float = 0.0,

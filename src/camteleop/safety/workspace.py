@@ -23,6 +23,7 @@ from camteleop.config import SafetyConfig
 from camteleop.geometry import Pose
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
+from camteleop.safety.collision import trusted_pose
 
 #: Half extents of the body's collision box (``body_box`` in the model; DESIGN.md section 5), metres.
 BODY_BOX_HALF_M = (0.425, 0.12, 0.09)
@@ -47,7 +48,7 @@ class TableTop:
     yaw_rad: float
     top_z_m: float
 
-    def covers(self, p_body: NDArray[np.float64], grow_m: float = 0.0) -> bool:
+    def covers(self, p_body: NDArray[np.float64] | tuple[float, float], grow_m: float = 0.0) -> bool:
         """Whether a point is above (or below) the top, grown by ``grow_m`` on every side."""
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
         dx, dy = p_body[0] - self.centre_xy_m[0], p_body[1] - self.centre_xy_m[1]
@@ -106,6 +107,10 @@ class Workspace:
         self.keepout_low_m = np.array([-BODY_BOX_HALF_M[0] - grow, -BODY_BOX_HALF_M[1] - grow,
                                        -BODY_BOX_HALF_M[2] - grow])
         self.keepout_high_m = -self.keepout_low_m
+        # Python floats for the per-tick test (numpy's calls on 3-vectors cost more than the comparisons).
+        self._shoulder = tuple(self.shoulder_m.tolist())
+        self._inside_low = tuple((self.keepout_low_m + 1e-9).tolist())
+        self._inside_high = tuple((self.keepout_high_m - 1e-9).tolist())
 
     def contains(self, p_body: NDArray[np.float64]) -> bool:
         """Whether a hand position satisfies every rule."""
@@ -113,14 +118,17 @@ class Workspace:
 
     def _violations(self, p: NDArray[np.float64]) -> list[str]:
         out = []
-        if np.linalg.norm(p - self.shoulder_m) > self.reach_m + 1e-9:
+        x, y, z = p.tolist()
+        sx, sy, sz = self._shoulder
+        if math.sqrt((x - sx) ** 2 + (y - sy) ** 2 + (z - sz) ** 2) > self.reach_m + 1e-9:
             out.append("reach")
-        if p[2] < self.floor_z_m - 1e-9:
+        if z < self.floor_z_m - 1e-9:
             out.append("floor")
         for t in self.tables:
-            if t.covers(p) and p[2] < t.top_z_m + self.table_clearance_m - 1e-9:
+            if z < t.top_z_m + self.table_clearance_m - 1e-9 and t.covers((x, y)):
                 out.append(f"table:{t.name}")
-        if np.all(p > self.keepout_low_m + 1e-9) and np.all(p < self.keepout_high_m - 1e-9):
+        lo, hi = self._inside_low, self._inside_high
+        if lo[0] < x < hi[0] and lo[1] < y < hi[1] and lo[2] < z < hi[2]:
             out.append("body")
         return out
 
@@ -157,7 +165,9 @@ class Workspace:
                     hit.append(rule)
         if not hit:
             return WorkspaceResult(body_T_hand, (), 0.0)
-        return WorkspaceResult(Pose(body_T_hand.rotation, p), tuple(hit), float(np.linalg.norm(p - p0)))
+        # The rotation is the (validated) target's: only the position changed.
+        return WorkspaceResult(trusted_pose(body_T_hand.rotation, p), tuple(hit),
+                               float(np.linalg.norm(p - p0)))
 
 
 __all__ = ["BODY_BOX_HALF_M", "TableTop", "Workspace", "WorkspaceResult", "table_tops"]
