@@ -215,3 +215,43 @@ def test_proxies_sit_at_capsule_ends() -> None:
         assert model.geom_size[g][0] == pytest.approx(model.geom_size[upper][0])
         assert np.linalg.norm(col.data.geom_xpos[g] - centre) == pytest.approx(half, abs=1e-9)
     assert col.pair_name(ends[0], model.geom("body_box").id) == ("arm_upper", "body_box")
+
+
+def test_check_on_the_ik_model_gives_the_checkers_verdict() -> None:
+    """The safety layer checks the joints it sends on the IK's model (same scene, capsule-end proxies, contacts to
+    the report distance): the verdict equals the checker's own at its margins, and so do the distance and the
+    closest pair when nothing penetrates (MuJoCo's depths of a capsule and of its end spheres differ)."""
+    pytest.importorskip("mink")
+    from camteleop.config import SafetyConfig
+    from camteleop.safety.ik import CollisionAwareIK
+
+    cfg = SafetyConfig()
+    ik = CollisionAwareIK("tabletop", cfg)
+    checker = CollisionChecker("tabletop", margin_m=cfg.check_margin_m, report_distance_m=cfg.detection_distance_m)
+    assert checker.can_judge(ik.collision)
+    assert not checker.can_judge(CollisionModel("tabletop", contact_distance_m=0.03))
+    assert not CollisionChecker("tabletop", margin_m=0.01, report_distance_m=0.1).can_judge(ik.collision)
+    rng = np.random.default_rng(4)
+    rejected = close = 0
+    for jaw, excluded in ((0.0, ()), (1.0, ()), (0.3, ("cup",))):
+        checker.set_excluded_objects(excluded)
+        ik.set_excluded_objects(excluded)
+        for q in _random_q(rng, 700):
+            own = checker.check(q, jaw)
+            on_ik = checker.check(q, jaw, evaluate=ik.evaluate)
+            assert on_ik.ok == own.ok
+            if own.min_distance_m < 0.0:  # penetration depths differ between a capsule and its end spheres
+                assert not on_ik.ok and on_ik.min_distance_m < 0.0
+                rejected += 1
+                continue
+            assert on_ik.min_distance_m == pytest.approx(own.min_distance_m, abs=1e-9)
+            if own.min_distance_m < checker.report_distance_m - 1e-6:
+                if set(on_ik.closest or ()) != set(own.closest or ()):  # a tie (the order follows geom ids)
+                    col = checker.collision
+                    a, b = (col.model.geom(name).id for name in on_ik.closest or ())
+                    tie = mujoco.mj_geomDistance(col.model, col.data, a, b, 0.1, None)
+                    assert tie == pytest.approx(own.min_distance_m, abs=1e-6)
+                close += 1
+            assert (on_ik.reason == "") == (own.reason == "")
+            rejected += not own.ok
+    assert rejected > 200 and close > 500

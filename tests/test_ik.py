@@ -358,3 +358,31 @@ def test_lean_qp_matches_mink_solve_ik(ik: CollisionAwareIK) -> None:
                 np.testing.assert_allclose(got, want, atol=1e-7)
                 compared += 1
     assert compared > 40
+
+
+def test_step_from_evaluated_joints_reuses_their_contacts_exactly(ik: CollisionAwareIK) -> None:
+    """After evaluate() (the safety layer's check of the joints it sends) the next step from those joints builds
+    the same rows from the same contacts; anything in between that changes the joints or the scene voids them."""
+    rng = np.random.default_rng(8)
+    for q in _near_obstacle_configs(ik, 15, seed=9):
+        target = ik.hand_rt(q)
+        target = (target[0], target[1] + rng.normal(0.0, 0.01, 3))
+        ik.evaluate(q, 0.0)
+        assert ik._contacts_current()
+        reused = ik.step(q, 0.0, target, "position_roll", None, q_measured_rad=q)
+        ik.hand_rt(q + 0.01, 0.0)  # other joints: the contacts are stale
+        assert not ik._contacts_current()
+        fresh = ik.step(q, 0.0, target, "position_roll", None, q_measured_rad=q)
+        np.testing.assert_array_equal(reused.q_arm_rad, fresh.q_arm_rad)
+        assert (reused.min_distance_m, reused.closest, reused.constrained_pairs) == \
+            (fresh.min_distance_m, fresh.closest, fresh.constrained_pairs)
+    q = _near_obstacle_configs(ik, 1, seed=10)[0]
+    ik.evaluate(q, 0.0)
+    ik._load(q, 0.0)
+    assert ik._contacts_current()
+    ik._load(q, 1.0)  # the jaw differs
+    assert not ik._contacts_current()
+    ik.evaluate(q, 0.0)
+    ik.set_excluded_objects(())  # a scene change
+    ik._load(q, 0.0)
+    assert not ik._contacts_current()

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import operator
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,6 +142,8 @@ class CollisionModel:
         self._object_types = {name: (m.geom_contype[g].copy(), m.geom_conaffinity[g].copy())
                               for name, g in self._object_geoms.items()}
         self._excluded: frozenset[str] = frozenset()
+        #: Counts changes of the scene (object poses, allowed contacts): contacts computed before are stale.
+        self.version = 0
         self.set_configuration(np.zeros(NUM_ARM_JOINTS), 0.0)
 
     def _compile(self, mujoco: Any, proxies: bool) -> Any:
@@ -205,6 +207,7 @@ class CollisionModel:
         self._mujoco.mju_mat2Quat(quat, np.ascontiguousarray(body_T_object.rotation).reshape(9))
         self.model.body_pos[b] = np.add(body_T_object.translation, (0.0, 0.0, BODY_HEIGHT_M))
         self.model.body_quat[b] = quat
+        self.version += 1
 
     def object_pose(self, name: str) -> Pose:
         """``body_T_object`` as this model has it."""
@@ -227,6 +230,7 @@ class CollisionModel:
             self.model.geom_contype[geoms] = 0 if off else contype
             self.model.geom_conaffinity[geoms] = 0 if off else conaffinity
         self._excluded = keys
+        self.version += 1
 
     # ---- queries ---------------------------------------------------------------------------------------
 
@@ -331,20 +335,26 @@ class CollisionChecker:
         """The scene the checker models."""
         return self.collision.scene
 
-    def _slack(self, contact: Any, n: int) -> NDArray[np.float64]:
-        """Each contact's distance minus its margin (negative: too close)."""
+    def _slack(self, contact: Any, n: int, collision: CollisionModel | None = None) -> NDArray[np.float64]:
+        """Each contact's distance minus its margin (negative: too close); geoms of ``collision`` (default: ours)."""
         dist = contact.dist[:n]
         if self.self_margin_m == self.margin_m:
             return np.asarray(dist - self.margin_m)
         geom = contact.geom[:n]
-        moving = self.collision.geom_moving
+        moving = (self.collision if collision is None else collision).geom_moving
         own = moving[geom[:, 0]] & moving[geom[:, 1]]
         return np.asarray(dist - np.where(own, self.self_margin_m, self.margin_m))
 
-    def _worst_contact(self) -> tuple[float, int, bool]:
-        """Smallest distance (capped), the index of the contact closest to its margin (-1: none), and the verdict."""
-        d = self.collision.data
-        self._mj_collision(self._model, d)
+    def _worst_contact(self, collision: CollisionModel | None = None, data: Any = None) -> tuple[float, int, bool]:
+        """Smallest distance (capped), the index of the contact closest to its margin (-1: none), and the verdict.
+
+        Collides our model's data; or judges the contacts ``data`` of ``collision`` already holds.
+        """
+        if data is None:
+            d = self.collision.data
+            self._mj_collision(self._model, d)
+        else:
+            d = data
         n = d.ncon
         if n == 0:
             return self.report_distance_m, -1, True
@@ -354,7 +364,7 @@ class CollisionChecker:
             i = int(dist.argmin())
             closest = float(dist[i])
             return min(closest, self.report_distance_m), i, closest >= self.margin_m
-        slack = self._slack(contact, n)
+        slack = self._slack(contact, n, collision)
         i = int(slack.argmin())
         return min(float(contact.dist[:n].min()), self.report_distance_m), i, bool(slack[i] >= 0.0)
 
@@ -400,8 +410,29 @@ class CollisionChecker:
         # the few there are exactly, like check() does.
         return n == 0 or float(self._slack(d.contact, n).min()) >= 0.0
 
-    def check(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> CollisionReport:
-        """Full verdict with the closest pair and the reason for a rejection."""
+    def can_judge(self, collision: CollisionModel) -> bool:
+        """Whether :meth:`check` may judge the contacts of ``collision`` instead of colliding its own model.
+
+        True for a model of the same scene (proxies allowed: spheres inside the capsules only add contacts that
+        are no closer) whose contacts reach at least the report distance.
+        """
+        return (collision.scene == self.collision.scene
+                and collision.contact_distance_m >= self.report_distance_m
+                and collision.self_contact_distance_m >= self.report_distance_m
+                and set(self.collision.geom_names) <= set(collision.geom_names))
+
+    def check(self, q_arm_rad: ArrayLike, jaw_open_fraction: float, *,
+              evaluate: Callable[[NDArray[np.float64], float], tuple[CollisionModel, Any]] | None = None,
+              ) -> CollisionReport:
+        """Full verdict with the closest pair and the reason for a rejection.
+
+        Args:
+            q_arm_rad: The joints.
+            jaw_open_fraction: The jaw opening.
+            evaluate: Instead of our own model: loads and collides the configuration on another model that
+                :meth:`can_judge` accepts (the IK's, whose next step from this configuration reuses the contacts)
+                and returns it and its data. The same margins judge the contacts.
+        """
         q = arm_vector(q_arm_rad)
         v = q.tolist()
         if not (all(map(math.isfinite, v)) and math.isfinite(jaw_open_fraction)):
@@ -411,16 +442,22 @@ class CollisionChecker:
                      if not lo - 1e-9 <= v <= hi + 1e-9]
             return CollisionReport(False, math.nan, None, f"outside the joint limits: {names}")
         self.checks += 1
-        self.collision.set_configuration(q, jaw_open_fraction)
-        dist, i, ok = self._worst_contact()
+        if evaluate is None:
+            col: CollisionModel = self.collision
+            col.set_configuration(q, jaw_open_fraction)
+            dist, i, ok = self._worst_contact()
+            data = col.data
+        else:
+            col, data = evaluate(q, jaw_open_fraction)
+            dist, i, ok = self._worst_contact(col, data)
         if i < 0:
             return CollisionReport(True, dist)
-        c = self.collision.data.contact
+        c = data.contact
         g1, g2 = int(c.geom[i][0]), int(c.geom[i][1])
-        pair = self.collision.pair_name(g1, g2)
+        pair = col.pair_name(g1, g2)
         if not ok:
             gap = float(c.dist[i])
-            margin = self.self_margin_m if self.collision.is_self_pair(g1, g2) else self.margin_m
+            margin = self.self_margin_m if col.is_self_pair(g1, g2) else self.margin_m
             what = "penetrates" if gap < 0 else "is too close to"
             return CollisionReport(False, dist, pair, f"{pair[0]} {what} {pair[1]} ({gap * 1000:.1f} mm, "
                                                       f"margin {margin * 1000:.0f} mm)")

@@ -316,6 +316,9 @@ class SafetyLayer:
             self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M,
             report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
         self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed)
+        # The joints about to be sent are checked on the IK's model when the checker can judge its contacts:
+        # the same check at the same margins, and the next IK step from those joints reuses the contacts.
+        self._evaluate = self.ik.evaluate if self.checker.can_judge(self.ik.collision) else None
         self.workspace = Workspace(cfg, self.ik.collision.scene)
         self.dt_s = 1.0 / cfg.rate_hz
         self._s = _State()
@@ -513,7 +516,7 @@ class SafetyLayer:
 
     def _jaw_ok(self, q: NDArray[np.float64], gripper_from: float, gripper_to: float) -> CollisionReport:
         """Check ``q`` with the jaw at its target and, if it moves, along the way (every 0.25 of the range)."""
-        report = self.checker.check(q, gripper_to)
+        report = self.checker.check(q, gripper_to, evaluate=self._evaluate)
         if not report.ok or abs(gripper_to - gripper_from) < 1e-6:
             return report
         steps = max(1, math.ceil(abs(gripper_to - gripper_from) / 0.25))
@@ -522,6 +525,12 @@ class SafetyLayer:
             if not mid.ok:
                 return mid
         return report
+
+    def _checked_hand_rt(self) -> RT:
+        """``body_T_hand`` of the joints :meth:`_jaw_ok` checked last (at the jaw's target)."""
+        if self._evaluate is None:
+            return self.checker.hand_rt()
+        return self.ik.collision.hand_rt(self.ik.configuration.data)
 
     def _hold_arm_move_gripper(self, cmd: ArmCommand, now_s: float) -> SafetyDecision:
         """A fresh command without a target: hold the arm; change the gripper if asked and if it is clear."""
@@ -595,7 +604,7 @@ class SafetyLayer:
             self._log("collision", logging.WARNING, "safety: command rejected: %s", report.reason)
             return self._hold(now_s, f"rejected: {report.reason}", rejected_collision=True, target=goal,
                               min_clearance_m=report.min_distance_m, **flags)
-        hand = self.checker.hand_rt()
+        hand = self._checked_hand_rt()
         # The IK is linearised: verify the hand's actual displacement and shrink the step if it is too fast.
         dp, dr = _distance(s.hand_cmd, hand)
         ratio = max(dp / (speed * self.dt_s), dr / (cfg.max_angular_speed_rad_s * self.dt_s))
@@ -605,7 +614,7 @@ class SafetyLayer:
             if not report.ok:
                 return self._hold(now_s, f"rejected: {report.reason}", rejected_collision=True, target=goal,
                                   min_clearance_m=report.min_distance_m, **flags)
-            hand = self.checker.hand_rt()
+            hand = self._checked_hand_rt()
             flags["clamped_speed"] = True
         clamped = tuple(name for name, key in (("workspace", "clamped_workspace"), ("speed", "clamped_speed"),
                                                ("joint_limits", "clamped_joint_limits")) if flags.get(key))
@@ -717,7 +726,7 @@ class SafetyLayer:
             self._log("collision", logging.WARNING, "safety: planned sample rejected: %s", report.reason)
             return self._hold(now_s, f"rejected planned sample: {report.reason}", rejected_collision=True,
                               target=goal, min_clearance_m=report.min_distance_m, **flags)
-        hand = self.checker.hand_rt()
+        hand = self._checked_hand_rt()
         hand_pose = trusted_pose(*hand)  # MuJoCo's forward kinematics of the checked joints
         sent, err = self._send(SafeCommand(q, plan.gripper, now_s, hand_pose, reason="planned move"))
         if sent is None:

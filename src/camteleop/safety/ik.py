@@ -189,15 +189,15 @@ class CollisionLimit:
         """Constraint rows of the last :meth:`prepare`."""
         return int(self._gap.shape[0])
 
-    def _contacts(self, data: Any) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
-                                            NDArray[np.intp]]:
+    def _contacts(self, data: Any, collide: bool = True) -> tuple[NDArray[np.int64], NDArray[np.float64],
+                                                                 NDArray[np.float64], NDArray[np.intp]]:
         """Collide ``data``; return the contacts within the detection distance.
 
         Returns:
             Pair keys, distances, margins, and the contacts' indices in ``data.contact``.
         """
         col = self.collision
-        n = col.collide(data)
+        n = col.collide(data) if collide else int(data.ncon)
         if n == 0:
             return _NO_KEYS, _NO_FLOATS, _NO_FLOATS, _NO_INDEX
         contacts = data.contact
@@ -224,10 +224,16 @@ class CollisionLimit:
         self.measured_minima = self._pair_minima(keys, dist)
         self._measured_above = float((dist - margins).min()) if len(dist) else math.inf
 
-    def prepare(self, data: Any) -> None:
-        """Collide ``data`` (kinematics current) and build one row per contact closer than the detection distance."""
+    def prepare(self, data: Any, collide: bool = True) -> None:
+        """Collide ``data`` (kinematics current) and build one row per contact closer than the detection distance.
+
+        Args:
+            data: The configuration's MuJoCo data (kinematics and centres of mass current).
+            collide: False: ``data`` already holds this configuration's contacts (see
+                :meth:`CollisionAwareIK.evaluate`).
+        """
         col = self.collision
-        keys, dist, margins, idx = self._contacts(data)
+        keys, dist, margins, idx = self._contacts(data, collide)
         measured = self.measured_minima
         above = self._measured_above if measured is not None else math.inf
         self.min_distance_m, self.closest = col.contact_distance_m, None
@@ -442,13 +448,39 @@ class CollisionAwareIK:
         self._no_rows = np.zeros((0, nv))
         self._senses = [np.zeros(nv, dtype=np.intc)]  # by constraint count, grown on demand
         self._target_wxyz_xyz = np.zeros(7)
+        #: What evaluate() collided last: (qpos bytes, scene version, contact distances); None: nothing reusable.
+        self._evaluated: tuple[bytes, int, NDArray[np.float64]] | None = None
         self._cost_mode: str | None = None  # the tracking mode the frame task's costs are set for
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
         self._q[col.arm_qadr] = q_arm
         self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
+        if self._evaluated is not None and self._evaluated[0] != self._q.tobytes():
+            self._evaluated = None  # another configuration: the contacts evaluate() left are not its
         self.configuration.update(self._q)
+
+    def evaluate(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> tuple[CollisionModel, Any]:
+        """Load and collide a configuration on the IK's own model; return the model and its data.
+
+        For the safety layer's check of the joints it sends (:meth:`CollisionChecker.check` with ``evaluate``):
+        the next :meth:`step` from the same joints and jaw then builds its rows from these contacts instead of
+        colliding again.
+        """
+        self._load(arm_vector(q_arm_rad), jaw_open_fraction)
+        data = self.configuration.data
+        n = self.collision.collide(data)
+        self._evaluated = (self._q.tobytes(), self.collision.version, data.contact.dist[:n].copy())
+        return self.collision, data
+
+    def _contacts_current(self) -> bool:
+        """Whether the IK data holds evaluate()'s contacts of the configuration loaded now (scene unchanged)."""
+        ev = self._evaluated
+        if ev is None or ev[0] != self._q.tobytes() or ev[1] != self.collision.version:
+            return False
+        data = self.configuration.data
+        # The contacts themselves, in case anything collided this data since (a cheap fingerprint).
+        return int(data.ncon) == len(ev[2]) and bool((data.contact.dist[:len(ev[2])] == ev[2]).all())
 
     def hand_pose(self, q_arm_rad: ArrayLike, jaw_open_fraction: float = 0.0) -> Pose:
         """Forward kinematics: ``body_T_hand`` for joint angles."""
@@ -583,7 +615,7 @@ class CollisionAwareIK:
                 col.set_configuration(q_meas, jaw, self._measured_data)
                 lim.measure(self._measured_data)
         self._load(q, jaw_open_fraction)
-        lim.prepare(self.configuration.data)
+        lim.prepare(self.configuration.data, collide=not self._contacts_current())
         self._speed_limit.scale = self.last_speed_scale = self.speed_scale(lim.clearance_above_margin_m)
         self._set_target(body_T_target, mode)
         self._posture_q[col.jaw_qadr] = self._q[col.jaw_qadr]
