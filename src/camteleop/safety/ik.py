@@ -53,6 +53,7 @@ TRACKING_MODES = ("position", "position_roll", "full")
 _NO_KEYS = np.zeros(0, np.int64)
 _NO_FLOATS = np.zeros(0)
 _NO_INDEX = np.zeros(0, np.intp)
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[YZX] * b[ZXY] - a[ZXY] * b[YZX]
 for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX):
     _empty.setflags(write=False)
 
@@ -166,6 +167,7 @@ class CollisionLimit:
         self._nv = int(collision.model.nv)
         #: Per body: translational and rotational Jacobian of its origin (rows 0-2, 3-5), filled on demand.
         self._body_jac = np.zeros((int(collision.model.nbody), 6, self._nv))
+        self._geom_moves = ~collision.body_static  # per geom: its body moves with the arm
         self._jaw_dof = collision.jaw_dofadr
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
@@ -258,8 +260,8 @@ class CollisionLimit:
         # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2 and p1, p2 the witness
         # points on either side of the contact midpoint; the row bounds -d'(q) dq, so both sides in one pass:
         # row = n . J1(p1) + (-n) . J2(p2).
-        both = self._rows(data, np.concatenate((geoms[:, 0], geoms[:, 1])),
-                          np.concatenate((pos - half, pos + half)), np.concatenate((normal, -normal)))
+        both = self._rows(data, geoms.T.ravel(), np.concatenate((pos - half, pos + half)),
+                          np.concatenate((normal, -normal)))
         G = both[:n] + both[n:]
         G[:, self._jaw_dof] = 0.0  # the jaw is not an IK variable
         self._G, self._gap = G, gap
@@ -277,7 +279,7 @@ class CollisionLimit:
         """
         col = self.collision
         out = np.zeros((len(geoms), self._nv))
-        sel = np.flatnonzero(~col.body_static[geoms])
+        sel = np.flatnonzero(self._geom_moves[geoms])
         if len(sel) == 0:
             return out
         bodies = col.geom_body[geoms[sel]]
@@ -290,9 +292,7 @@ class CollisionLimit:
         # [n, r x n] . [Jp; Jr] (np.cross costs more than the rest of the row build at these sizes).
         coeff = np.empty((len(sel), 1, 6))
         coeff[:, 0, :3] = n
-        coeff[:, 0, 3] = r[:, 1] * n[:, 2] - r[:, 2] * n[:, 1]
-        coeff[:, 0, 4] = r[:, 2] * n[:, 0] - r[:, 0] * n[:, 2]
-        coeff[:, 0, 5] = r[:, 0] * n[:, 1] - r[:, 1] * n[:, 0]
+        coeff[:, 0, 3:] = r[:, _YZX] * n[:, _ZXY] - r[:, _ZXY] * n[:, _YZX]
         out[sel] = (coeff @ jac[bodies])[:, 0]
         return out
 
