@@ -146,13 +146,20 @@ class OperatorWindow:
         cv2 = self._cv2
         if self.closed:
             return
+        # Before the first imshow the window may not be mapped yet: only a shown window can have been closed.
+        # Look before showing again: imshow would re-open a window the operator closed.
+        if self._shown:
+            try:
+                visible = cv2.getWindowProperty(self.title, cv2.WND_PROP_VISIBLE)
+            except cv2.error:  # the Qt back end raises for a window that no longer exists
+                visible = -1.0
+            if visible < 1:
+                self.closed = True
+                return
         if image_rgb is not None:
             cv2.imshow(self.title, cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
             self._shown = True
-        key = cv2.waitKey(1) & 0xFF
-        # Before the first imshow the window may not be mapped yet: only a shown window can have been closed.
-        gone = self._shown and cv2.getWindowProperty(self.title, cv2.WND_PROP_VISIBLE) < 1
-        if key in (ord("q"), 27) or gone:
+        if cv2.waitKey(1) & 0xFF in (ord("q"), 27):
             self.closed = True
 
     def close(self) -> None:
