@@ -95,6 +95,8 @@ class SafetyDecision:
         held_stale, held_no_command, held_reengaging: Why the arm held without refusing anything.
         planning: A planned move is being executed (or was just planned).
         planning_failed: A planned move was asked for and none was found.
+        converging: Re-engaging: the arm is still closing in on the target at the limited re-engagement speed
+            (after a tracking loss or a planned move), not yet following it.
         ik_failed: The IK found no step that satisfies the constraints.
         robot_unavailable: The robot did not answer (state or command).
     """
@@ -115,6 +117,7 @@ class SafetyDecision:
     held_reengaging: bool = False
     planning: bool = False
     planning_failed: bool = False
+    converging: bool = False
     ik_failed: bool = False
     robot_unavailable: bool = False
 
@@ -578,6 +581,7 @@ class SafetyLayer:
                 s.slow_since_s = None
             else:
                 speed = cfg.reengage_speed_m_s + (cfg.max_linear_speed_m_s - cfg.reengage_speed_m_s) * max(0.0, ramp)
+        flags["converging"] = s.slow_since_s is not None
         speed *= self.ik.last_speed_scale
         ref, limited = self._rate_limit(goal, mode, speed)
         flags["clamped_speed"] = limited

@@ -179,11 +179,12 @@ def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticS
                 cmd = record.command
                 if truth.speed_mps >= SETTLED_SPEED_M_S:
                     slow_since = t
-                # The end-effector error is the steady-state error: the operator has held still for a moment
-                # (tracking lag behind a moving wrist is the speed limit's doing, plotted separately).
+                # The end-effector error is the steady-state error while the arm follows the operator: the
+                # operator has held still for a moment and the arm is not re-engaging (the lag behind a moving
+                # wrist and the slow catch-up after a loss are the speed limits' doing, plotted separately).
                 following = (cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
                              and decision.action == "follow" and not decision.clamped_workspace
-                             and t - slow_since >= SETTLED_S)
+                             and not decision.converging and t - slow_since >= SETTLED_S)
                 run.following.append(bool(following))
             robot.advance(dt)
             t += dt
