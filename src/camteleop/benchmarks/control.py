@@ -61,10 +61,20 @@ def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 
             return out
 
         layer.ik.step = timed_step  # type: ignore[method-assign]  # time the real IK inside the real tick
+        state_s: list[float] = []
+        read = robot.state
+
+        def timed_state() -> Any:
+            t0 = time.perf_counter()
+            out = read()
+            state_s.append(time.perf_counter() - t0)
+            return out
+
         tick_s: list[float] = []
         follow_s: list[float] = []
         sent_q: list[np.ndarray] = []
         p0 = robot.state().body_T_hand.translation
+        robot.state = timed_state  # type: ignore[method-assign]  # the tick's robot read (the backend's cost)
         for k, cmd in enumerate(scripted_commands(layer.dt_s, ticks, (float(p0[0]), float(p0[1]), float(p0[2])))):
             t0 = time.perf_counter()
             decision = layer.tick(cmd, k * layer.dt_s)
@@ -76,6 +86,7 @@ def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 
                 sent_q.append(np.asarray(decision.sent.q_arm_rad))
             robot.advance(layer.dt_s)
         layer.ik.step = step  # type: ignore[method-assign]
+        robot.state = read  # type: ignore[method-assign]
         sim = _sim_speed(robot)
         checks = _check_rate(layer, sent_q, seed)
         planning = _planning(layer, plans, seed)
@@ -88,6 +99,7 @@ def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 
         "ik_constrained_pairs": {"mean": round(float(np.mean(pairs)), 1), "max": int(np.max(pairs))},
         "safety_tick_ms": _ms(tick_s),
         "safety_tick_follow_ms": _ms(follow_s),
+        "robot_state_in_tick_ms": _ms(state_s),
         "collision_checks_per_s": checks,
         "sim": sim,
         "planning": planning,

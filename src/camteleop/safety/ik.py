@@ -167,6 +167,7 @@ class CollisionLimit:
         self._nv = int(collision.model.nv)
         #: Per body: translational and rotational Jacobian of its origin (rows 0-2, 3-5), filled on demand.
         self._body_jac = np.zeros((int(collision.model.nbody), 6, self._nv))
+        self._body_jac_views = [(j[:3], j[3:]) for j in self._body_jac]  # mj_jacBody's outputs, per body
         self._geom_moves = ~collision.body_static  # per geom: its body moves with the arm
         self._jaw_dof = collision.jaw_dofadr
         self._mujoco = collision._mujoco
@@ -283,10 +284,10 @@ class CollisionLimit:
         if len(sel) == 0:
             return out
         bodies = col.geom_body[geoms[sel]]
-        jac = self._body_jac
+        jac, views = self._body_jac, self._body_jac_views
         model, jac_body = col.model, self._mujoco.mj_jacBody
         for b in set(bodies.tolist()):
-            jac_body(model, data, jac[b, :3], jac[b, 3:], b)
+            jac_body(model, data, *views[b], b)
         n = normals[sel]
         r = points_world[sel] - data.xpos[bodies]
         # [n, r x n] . [Jp; Jr] (np.cross costs more than the rest of the row build at these sizes).
