@@ -255,3 +255,24 @@ def test_check_on_the_ik_model_gives_the_checkers_verdict() -> None:
             assert (on_ik.reason == "") == (own.reason == "")
             rejected += not own.ok
     assert rejected > 200 and close > 500
+
+
+def test_check_on_another_model_falls_back_when_its_objects_differ() -> None:
+    """An object moved on the checker only: the check on the IK's model would miss it, so the checker's own runs."""
+    pytest.importorskip("mink")
+    from camteleop.config import SafetyConfig
+    from camteleop.safety.ik import CollisionAwareIK
+
+    cfg = SafetyConfig()
+    ik = CollisionAwareIK("tabletop", cfg)
+    checker = CollisionChecker("tabletop", margin_m=cfg.check_margin_m, report_distance_m=cfg.detection_distance_m)
+    q = np.array(READY_Q_RAD)
+    checker.collision.set_configuration(q, 0.0)
+    checker.set_object_pose("cup", Pose(translation=checker.hand_pose().translation - (0.0, 0.0, 0.05)))
+    assert not checker.check(q, 0.0).ok
+    assert not checker.check(q, 0.0, evaluate=ik.evaluate).ok
+    ik.set_object_pose("cup", checker.collision.object_pose("cup"))
+    assert not checker.check(q, 0.0, evaluate=ik.evaluate).ok
+    checker.set_excluded_objects(["cup"])
+    assert checker.check(q, 0.0).ok
+    assert checker.check(q, 0.0, evaluate=ik.evaluate).ok  # excluded on the checker only: its own verdict

@@ -221,6 +221,11 @@ class CollisionModel:
         """Objects the arm may touch (the grasp target, the held object)."""
         return self._excluded
 
+    def scene_state(self) -> tuple[frozenset[str], bytes]:
+        """What can change in the scene: the excluded objects and the objects' poses (to compare two models)."""
+        bodies = list(self._object_body.values())
+        return self._excluded, self.model.body_pos[bodies].tobytes() + self.model.body_quat[bodies].tobytes()
+
     def set_excluded_objects(self, names: Iterable[str]) -> None:
         """Let the arm touch these objects (their contacts are switched off); all others are obstacles."""
         keys = frozenset(self._object_key(n) for n in names)
@@ -449,7 +454,16 @@ class CollisionChecker:
             data = col.data
         else:
             col, data = evaluate(q, jaw_open_fraction)
-            dist, i, ok = self._worst_contact(col, data)
+            if col.scene_state() != self.collision.scene_state():
+                # The other model's objects are not ours (moved on one model only): judge on our own.
+                log.warning("collision check: the evaluating model's objects differ from the checker's; "
+                            "checking on the checker's model")
+                col = self.collision
+                col.set_configuration(q, jaw_open_fraction)
+                dist, i, ok = self._worst_contact()
+                data = col.data
+            else:
+                dist, i, ok = self._worst_contact(col, data)
         if i < 0:
             return CollisionReport(True, dist)
         c = data.contact
