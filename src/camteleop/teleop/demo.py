@@ -165,7 +165,7 @@ def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticS
                 run.latency_ms.append(pending_latency + record.tick_ms)
                 pending_latency = None
             decision = record.decision
-            if np.isfinite(decision.min_clearance_m):
+            if decision.sent is not None and np.isfinite(decision.min_clearance_m):  # a rejected one never moved
                 run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
             run.commands_sent += decision.sent is not None
             run.commands_held += decision.held

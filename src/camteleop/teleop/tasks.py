@@ -22,7 +22,8 @@ from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
-RELEASE_GAP_M = 0.03  # the held object's bottom above the box floor when the operator opens the hand
+RELEASE_GAP_M = 0.03  # the held object's bottom above the box floor when the operator opens the hand ...
+RIM_CLEARANCE_M = 0.05  # ... but the hand stays this far above the box's walls, so the opening jaw misses them
 #: Where in the box each object goes, along the box's x axis from its centre (metres): an object released on
 #: top of one already there tips over and is thrown out.
 BOX_SLOTS_M = (0.10, -0.04)
@@ -49,16 +50,18 @@ def _box_floor_body(scene: SceneSpec) -> np.ndarray:
 
 def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
                   slot: int) -> list[Phase]:
-    """Lift, go around the other objects to the box, lower the object nearly to its floor and let go.
+    """Lift, go around the other objects to the box, lower the object into it and let go.
 
     The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
     """
     box = _box_floor_body(scene) + np.array([BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0, 0.0])
+    obstacle = next(o for o in scene.obstacles if o.kind == "storage_box")
+    rim_z = obstacle.pos_m[2] + max(s.pos_m[2] + s.size[2] for s in obstacle.shapes) - BODY_HEIGHT_M
     hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
     up = np.array([p_grasp[0], p_grasp[1], CARRY_HEIGHT_M])
     via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
-    release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
+    release = np.array([box[0], box[1], max(box[2] + hand_above_bottom + RELEASE_GAP_M, rim_z + RIM_CLEARANCE_M)])
     return [
         MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
