@@ -6,6 +6,7 @@ functions whose names state the order (``_xyzw`` or ``_wxyz``). Units: metres, r
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -188,3 +189,26 @@ class Pose:
     def to_list(self) -> list[list[float]]:
         """The 4x4 matrix as nested lists (for JSON/YAML)."""
         return [[float(v) for v in row] for row in self.matrix]
+
+
+def trusted_pose(rotation: ArrayLike, translation: ArrayLike) -> Pose:
+    """A :class:`Pose` (copies, read-only) of a known rotation, without :class:`Pose`'s orthonormality test.
+
+    For rotations that are rotations by construction: MuJoCo's frame matrices (built from normalised
+    quaternions) and the rotation of an already validated :class:`Pose`. The test (``allclose`` and a
+    determinant) costs more than the rest of a tick's pose handling. Non-finite values and wrong shapes still
+    raise.
+
+    Raises:
+        InvalidInputError: Not a 3x3 rotation and a 3-vector, or not finite.
+    """
+    r = np.array(rotation, dtype=np.float64)
+    t = np.array(translation, dtype=np.float64).reshape(-1)
+    if r.shape != (3, 3) or t.shape != (3,) or not all(map(math.isfinite, r.ravel().tolist() + t.tolist())):
+        raise InvalidInputError(f"a kinematic pose needs a finite 3x3 rotation and 3-vector, got {r!r}, {t!r}")
+    r.setflags(write=False)
+    t.setflags(write=False)
+    pose = object.__new__(Pose)
+    object.__setattr__(pose, "rotation", r)  # Pose is frozen: the way its own __post_init__ sets fields
+    object.__setattr__(pose, "translation", t)
+    return pose

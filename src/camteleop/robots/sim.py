@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import logging
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -20,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from camteleop.config import SimConfig
 from camteleop.errors import InvalidInputError
-from camteleop.geometry import Pose, rotvec_from_rotation
+from camteleop.geometry import Pose, rotvec_from_rotation, trusted_pose
 from camteleop.mjrender import OffscreenRenderer, import_mujoco
 from camteleop.robots.base import (
     ARM_JOINT_NAMES,
@@ -156,6 +157,7 @@ class SimRobot(RobotBackend):
         self._data: Any = None
         self._renderer: OffscreenRenderer | None = None
         self._viewer: Any = None
+        self._held_at: tuple[float, str | None] = (math.nan, None)  # (sim time, held object) of the last state()
         self._fault: str | None = None
         self._seq = 0
         self._ik_data: Any = None
@@ -235,11 +237,13 @@ class SimRobot(RobotBackend):
         """Read joints, gripper opening, the hand pose (body frame) and whether an object is held."""
         data = self._live()
         p_world = data.site_xpos[self._hand_site]
-        body_T_hand = Pose(data.site_xmat[self._hand_site].reshape(3, 3).copy(),
-                           p_world - (0.0, 0.0, BODY_HEIGHT_M))
+        # MuJoCo's frame matrix is a rotation by construction (Pose's own test is most of this call's cost).
+        body_T_hand = trusted_pose(data.site_xmat[self._hand_site].reshape(3, 3), p_world - (0.0, 0.0, BODY_HEIGHT_M))
+        t_s = float(data.time)
+        if self._held_at[0] != t_s:  # the contacts change only when the physics steps
+            self._held_at = (t_s, self.held_object())
         return RobotState(data.qpos[self._arm_qadr].copy(), fraction_from_jaw_angle(data.qpos[self._jaw_qadr]),
-                          body_T_hand, float(data.time), self.held_object() is not None,
-                          data.qvel[self._arm_dadr].copy())
+                          body_T_hand, t_s, self._held_at[1] is not None, data.qvel[self._arm_dadr].copy())
 
     def command(self, cmd: SafeCommand) -> SafeCommand:
         """Set the joint and jaw servo targets; return the command as sent (joints clipped to the limits).
@@ -351,6 +355,7 @@ class SimRobot(RobotBackend):
             data.qpos[self._jaw_qadr] = jaw
             data.ctrl[self._jaw_act] = jaw
         mujoco.mj_forward(self._model, data)
+        self._held_at = (math.nan, None)  # teleported: the contacts changed without a step
 
     def solve_ik(self, body_T_hand_target: Pose, q_init: ArrayLike | None = None, **kwargs: Any) -> IKResult:
         """:func:`solve_ik` on this model (seed: the current joints), leaving the simulation untouched."""
@@ -415,7 +420,7 @@ class SimRobot(RobotBackend):
             raise InvalidInputError(f"no object {name!r} in scene {self._scene.name!r}; "
                                     f"objects: {list(self._object_body)}")
         b = self._object_body[key]
-        return Pose(data.xmat[b].reshape(3, 3).copy(), data.xpos[b] - (0.0, 0.0, BODY_HEIGHT_M))
+        return trusted_pose(data.xmat[b].reshape(3, 3), data.xpos[b] - (0.0, 0.0, BODY_HEIGHT_M))
 
     def held_object(self) -> str | None:
         """The object that touches both jaws (fixed pads and the moving finger), or None."""

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from camteleop.errors import InvalidInputError
-from camteleop.geometry import Pose
+from camteleop.geometry import Pose, trusted_pose
 from camteleop.mjrender import import_mujoco
 from camteleop.robots.base import ARM_JOINT_NAMES, JAW_OPEN_RAD, NUM_ARM_JOINTS, SPOT_JAW_JOINT
 from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec, build_xml, get_scene
@@ -65,29 +65,6 @@ def arm_vector(q_arm_rad: ArrayLike, name: str = "q_arm_rad") -> NDArray[np.floa
     if q.shape != (NUM_ARM_JOINTS,):
         raise InvalidInputError(f"{name} must hold {NUM_ARM_JOINTS} joint angles {ARM_JOINT_NAMES}, got {q.size}")
     return q
-
-
-def trusted_pose(rotation: ArrayLike, translation: ArrayLike) -> Pose:
-    """A :class:`Pose` (copies, read-only) of a known rotation, without :class:`Pose`'s orthonormality test.
-
-    For rotations that are rotations by construction: MuJoCo's frame matrices (built from normalised
-    quaternions) and the rotation of an already validated :class:`Pose`. The test (``allclose`` and a
-    determinant) costs more than the rest of a tick's pose handling. Non-finite values and wrong shapes still
-    raise.
-
-    Raises:
-        InvalidInputError: Not a 3x3 rotation and a 3-vector, or not finite.
-    """
-    r = np.array(rotation, dtype=np.float64)
-    t = np.array(translation, dtype=np.float64).reshape(-1)
-    if r.shape != (3, 3) or t.shape != (3,) or not all(map(math.isfinite, r.ravel().tolist() + t.tolist())):
-        raise InvalidInputError(f"a kinematic pose needs a finite 3x3 rotation and 3-vector, got {r!r}, {t!r}")
-    r.setflags(write=False)
-    t.setflags(write=False)
-    pose = object.__new__(Pose)
-    object.__setattr__(pose, "rotation", r)  # Pose is frozen: the way its own __post_init__ sets fields
-    object.__setattr__(pose, "translation", t)
-    return pose
 
 
 class CollisionModel:
