@@ -3,7 +3,9 @@
 The unmodified bosdyn-client (and ``--robot spot``) connects to it as to a robot: give the client the printed
 port and CA certificate (``--set spot.port=N --set spot.ca_cert=FILE``) and the credentials through
 ``BOSDYN_CLIENT_USERNAME``/``BOSDYN_CLIENT_PASSWORD``. The password comes from ``CAMTELEOP_SIM_SPOT_PASSWORD``
-or is generated and printed once. Runs until Ctrl-C.
+or is generated and printed once. Each client that acquires the free body lease finds the objects back where the
+scene puts them (``camteleop demo --robot spot`` runs each mode on a fresh table; ``--keep-objects`` turns that
+off). Runs until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ def register(sub: Any) -> None:
                    help="robot clock minus host clock (clients must time-sync)")
     p.add_argument("--require-estop", action="store_true",
                    help="motors stay off until an e-stop endpoint is registered (as on a real robot)")
+    p.add_argument("--keep-objects", action="store_true",
+                   help="leave the objects where the last client put them (default: reset them for each new client)")
     p.set_defaults(func=run)
 
 
@@ -47,7 +51,8 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     cfg = config_from_args(args)
     sim = cfg.sim if args.scene is None else dataclasses.replace(cfg.sim, scene=args.scene)
     options = SimSpotOptions(sim=sim, clock_offset_s=args.clock_offset_s,
-                             require_estop_endpoint=args.require_estop)
+                             require_estop_endpoint=args.require_estop,
+                             reset_objects_on_acquire=not args.keep_objects)
     password = os.environ.get(PASSWORD_ENV) or None
     server = SimSpotServer(username=args.username, password=password, host=args.host, port=args.port,
                            options=options, certs_dir=args.certs_dir, rpc_delay_s=args.rpc_delay_s)

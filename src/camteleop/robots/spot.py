@@ -58,6 +58,8 @@ log = logging.getLogger(__name__)
 
 HAND_COLOR_SOURCE = "hand_color_image"
 HAND_DEPTH_SOURCE = "hand_depth_in_hand_color_frame"
+#: Per-pixel object ids (1 + index in the scene's objects, 0 = none): served by ``camteleop sim-spot`` only.
+HAND_SEGMENTATION_SOURCE = "hand_segmentation_image"
 _API_JOINTS = tuple(f"arm0.{n}" for n in ARM_JOINT_NAMES)
 #: Manipulation API states after which a grasp is over.
 GRASP_TERMINAL_STATES = ("MANIP_STATE_GRASP_SUCCEEDED", "MANIP_STATE_GRASP_FAILED",
@@ -145,6 +147,7 @@ class SpotImage:
         frame_name_image_sensor: The sensor's frame name in ``transforms_snapshot``.
         transforms_snapshot: ``bosdyn.api.FrameTreeSnapshot`` of the capture.
         camera_model: ``bosdyn.api.ImageSource.PinholeModel`` of the color image.
+        object_ids: H x W object ids of the same capture (``hand_segmentation_image``), or None when not asked.
     """
 
     frame: RGBDFrame
@@ -152,6 +155,7 @@ class SpotImage:
     frame_name_image_sensor: str
     transforms_snapshot: Any
     camera_model: Any
+    object_ids: NDArray[np.int64] | None = None
 
 
 @dataclass(frozen=True)
@@ -732,8 +736,12 @@ class SpotRobot(RobotBackend):
 
     # ---- hand camera and the semi-autonomous grasp -----------------------------------------------------------
 
-    def hand_image(self) -> SpotImage:
+    def hand_image(self, segmentation: bool = False) -> SpotImage:
         """Capture the hand camera: RGB and depth registered to it, with intrinsics and the sensor pose.
+
+        Args:
+            segmentation: Also read ``hand_segmentation_image`` of the same capture (a simulated Spot's stand-in
+                for a detector's masks; a real Spot has no such source and answers with an error).
 
         Raises:
             SpotConnectionError: The image service did not answer.
@@ -742,21 +750,28 @@ class SpotRobot(RobotBackend):
         from bosdyn.api import image_pb2
         from bosdyn.client.exceptions import Error as BosdynError
         from bosdyn.client.frame_helpers import get_a_tform_b
-        from bosdyn.client.image import ImageClient, build_image_request
+        from bosdyn.client.image import ImageClient, UnknownImageSourceError, build_image_request
 
         self._raise_if_unavailable()
         client = self._clients.get("image") or self._robot.ensure_client(ImageClient.default_service_name)
         self._clients["image"] = client
         requests = [build_image_request(HAND_COLOR_SOURCE, quality_percent=90),
                     build_image_request(HAND_DEPTH_SOURCE, pixel_format=image_pb2.Image.PIXEL_FORMAT_DEPTH_U16)]
+        if segmentation:
+            requests.append(build_image_request(HAND_SEGMENTATION_SOURCE,
+                                                pixel_format=image_pb2.Image.PIXEL_FORMAT_GREYSCALE_U16))
         try:
-            color, depth = client.get_image(requests, timeout=max(self._cfg.rpc_timeout_s, 2.0))
+            color, depth, *extra = client.get_image(requests, timeout=max(self._cfg.rpc_timeout_s, 2.0))
+        except UnknownImageSourceError:
+            raise SpotCommandError(f"the robot has no {HAND_SEGMENTATION_SOURCE!r} image; only camteleop sim-spot "
+                                   "serves it: use detection.detector=yolo on a real Spot") from None
         except BosdynError as exc:
             raise SpotConnectionError(f"the hand camera images could not be read: {_explain_rpc(exc)}") from None
         rgb = _decode_color(color)
         depth_m = _decode_depth(depth)
         if depth_m.shape != rgb.shape[:2]:
             raise SpotCommandError(f"hand depth {depth_m.shape} is not registered to the color image {rgb.shape[:2]}")
+        ids = _decode_ids(extra[0], rgb.shape[:2]) if extra else None
         pin = color.source.pinhole.intrinsics
         k = Intrinsics(rgb.shape[1], rgb.shape[0], pin.focal_length.x, pin.focal_length.y, pin.principal_point.x,
                        pin.principal_point.y)
@@ -767,7 +782,34 @@ class SpotRobot(RobotBackend):
         t_local = shot.acquisition_time.ToNanoseconds() * 1e-9 - self._skew_s
         frame = RGBDFrame(rgb, depth_m, k, t_local, int(shot.acquisition_time.ToNanoseconds() // 1000))
         return SpotImage(frame, _pose_from_se3(body_T_camera), shot.frame_name_image_sensor,
-                         shot.transforms_snapshot, color.source.pinhole)
+                         shot.transforms_snapshot, color.source.pinhole, ids)
+
+    def world_object_poses(self) -> dict[str, Pose]:
+        """``body_T_object`` of every world object whose own frame (its name) the robot reports.
+
+        ``camteleop sim-spot`` lists its scene's objects this way (the simulation's truth); a real Spot lists
+        what its perception tracks, under other names.
+
+        Raises:
+            SpotConnectionError: The world object service did not answer.
+        """
+        from bosdyn.client.exceptions import Error as BosdynError
+        from bosdyn.client.frame_helpers import get_a_tform_b
+        from bosdyn.client.world_object import WorldObjectClient
+
+        self._raise_if_unavailable()
+        client = self._clients.get("world") or self._robot.ensure_client(WorldObjectClient.default_service_name)
+        self._clients["world"] = client
+        try:
+            objects = client.list_world_objects(timeout=max(self._cfg.rpc_timeout_s, 2.0)).world_objects
+        except BosdynError as exc:
+            raise SpotConnectionError(f"the world objects could not be read: {_explain_rpc(exc)}") from None
+        out = {}
+        for obj in objects:
+            body_T_object = get_a_tform_b(obj.transforms_snapshot, "body", obj.name)
+            if body_T_object is not None:
+                out[obj.name] = _pose_from_se3(body_T_object)
+        return out
 
     def grasp(self, choose: Callable[[RGBDFrame], tuple[float, float] | None],
               timeout_s: float | None = None) -> GraspOutcome:
@@ -936,6 +978,21 @@ def _decode_color(response: Any) -> NDArray[np.uint8]:
     raise SpotCommandError(f"unsupported hand color image format {img.format} / pixel format {img.pixel_format}")
 
 
+def _decode_ids(response: Any, shape: tuple[int, ...]) -> NDArray[np.int64]:
+    from bosdyn.api import image_pb2
+
+    img = response.shot.image
+    if response.status != image_pb2.ImageResponse.STATUS_OK:
+        raise SpotCommandError(f"the robot has no {HAND_SEGMENTATION_SOURCE!r} image (status "
+                               f"{image_pb2.ImageResponse.Status.Name(response.status)}); only camteleop sim-spot "
+                               "serves it: use detection.detector=yolo on a real Spot")
+    data = np.frombuffer(img.data, "<u2")
+    if img.format != image_pb2.Image.FORMAT_RAW or data.size != shape[0] * shape[1]:
+        raise SpotCommandError(f"the {HAND_SEGMENTATION_SOURCE!r} image is not raw 16-bit ids of the color "
+                               "image's size")
+    return data.reshape(shape).astype(np.int64)
+
+
 def _decode_depth(response: Any) -> NDArray[np.float32]:
     from bosdyn.api import image_pb2
 
@@ -955,6 +1012,7 @@ __all__ = [
     "GRASP_TERMINAL_STATES",
     "HAND_COLOR_SOURCE",
     "HAND_DEPTH_SOURCE",
+    "HAND_SEGMENTATION_SOURCE",
     "Credentials",
     "GraspOutcome",
     "LinkStats",

@@ -12,6 +12,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from camteleop.config import Config
 from camteleop.control.shared import ControlContext, GraspStatus, SharedController
 from camteleop.geometry import Pose
 from camteleop.perception.pipeline import PerceptionPipeline
+from camteleop.robots.base import RobotState
 from camteleop.robots.sim import SimRobot
 from camteleop.safety.filter import SafetyDecision, SafetyLayer
 from camteleop.types import ArmCommand, ControlMode, OperatorObservation, RGBDFrame
@@ -38,7 +40,105 @@ log = logging.getLogger(__name__)
 RELEASE_CLEAR_M = 0.15
 
 
-class SimAutonomy:
+class GraspRun(Protocol):
+    """A grasp in progress as the loop drives it (:class:`~camteleop.autonomy.grasp.GraspRoutine` is one)."""
+
+    history: list[tuple[float, str, str]]
+
+    @property
+    def running(self) -> bool:
+        """Whether a grasp is in progress."""
+
+    @property
+    def status(self) -> GraspStatus:
+        """The grasp as the shared controller sees it."""
+
+    def abort(self, t_s: float, why: str = "operator abort") -> None:
+        """Stop a running grasp."""
+
+    def step(self, state: RobotState, t_s: float) -> ArmCommand | None:
+        """This tick's command while running (None: hold)."""
+
+
+class Autonomy:
+    """What :class:`TeleopLoop` uses of the semi-autonomous side.
+
+    :class:`SimAutonomy` and :class:`~camteleop.autonomy.spot_autonomy.SpotAutonomy` implement it.
+
+    A subclass refreshes :attr:`estimates` in :meth:`observe`, tells the safety layer where the objects are in
+    :meth:`sync_safety` (through :meth:`_sync_objects`, which owns the allowed-contacts policy), and runs grasps
+    with :attr:`routine` (``running``, ``status``, ``abort``, ``step``, ``history``).
+
+    Args:
+        cfg: The configuration (detection and grasp sections).
+    """
+
+    routine: GraspRun
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.selector = TargetSelector(cfg.detection)
+        self.estimates: list[ObjectEstimate] = []
+        self._allowed: set[str] = set()
+        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand position when it last qualified
+        self.target: ObjectEstimate | None = None
+
+    def observe(self, now_s: float, body_T_hand: Pose) -> None:
+        """Refresh the detected objects (rate-limited)."""
+        raise NotImplementedError
+
+    def start(self, estimate: ObjectEstimate, now_s: float) -> None:
+        """Start grasping a located object."""
+        raise NotImplementedError
+
+    def sync_safety(self, safety: SafetyLayer, grasp_target: ObjectEstimate | None,
+                    body_T_hand: Pose | None = None) -> None:
+        """Tell the safety layer where the objects are, and which ones the gripper may touch."""
+        raise NotImplementedError
+
+    def object_under_hand(self, body_T_hand: Pose) -> ObjectEstimate | None:
+        """The best-ranked object within ``grasp.over_object_radius_m`` (horizontally) below the hand."""
+        p = body_T_hand.translation
+        radius = self.cfg.grasp.over_object_radius_m
+        for e in self.estimates:
+            if np.linalg.norm(e.p_top_body[:2] - p[:2]) < radius and e.p_top_body[2] < p[2]:
+                return e
+        return None
+
+    def _sync_objects(self, safety: SafetyLayer, poses: dict[str, Pose], held: str | None,
+                      grasp_target: ObjectEstimate | None, body_T_hand: Pose | None) -> None:
+        """Send the object poses and the allowed contacts to the safety layer.
+
+        The gripper may touch the object it holds, the grasp target while grasping, and (the operator grasping by
+        hand) an object right below or between the jaws: within ``grasp.over_object_radius_m`` horizontally.
+        Every other object stays an obstacle.
+        """
+        for name, pose in poses.items():
+            safety.set_object_pose(name, pose)
+        allowed = {held} if held else set()
+        if grasp_target is not None and poses:
+            allowed.add(min(poses, key=lambda n: float(np.linalg.norm(
+                poses[n].translation[:2] - grasp_target.p_top_body[:2]))))
+        if body_T_hand is not None:
+            p = body_T_hand.translation
+            radius = self.cfg.grasp.over_object_radius_m
+            allowed.update(n for n, pose in poses.items()
+                           if np.linalg.norm(pose.translation[:2] - p[:2]) < radius)
+            # An object stays allowed until the hand is RELEASE_CLEAR_M from where it last qualified: a released
+            # (or toppled) object is still between the jaws until the hand has backed off.
+            for name in allowed:
+                self._sticky[name] = p.copy()
+            for name, p_last in list(self._sticky.items()):
+                if float(np.linalg.norm(p - p_last)) < RELEASE_CLEAR_M:
+                    allowed.add(name)
+                else:
+                    del self._sticky[name]
+        if allowed != self._allowed:
+            self._allowed = allowed
+            safety.set_allowed_contacts(sorted(allowed))
+
+
+class SimAutonomy(Autonomy):
     """The semi-autonomous side in simulation: hand-camera detection, target selection, the grasp routine.
 
     Args:
@@ -47,17 +147,12 @@ class SimAutonomy:
     """
 
     def __init__(self, robot: SimRobot, cfg: Config) -> None:
+        super().__init__(cfg)
         self.robot = robot
-        self.cfg = cfg
         self.detector = SimDetector(robot, cfg.detection)
-        self.selector = TargetSelector(cfg.detection)
-        self.routine = GraspRoutine(cfg.grasp)
-        self.estimates: list[ObjectEstimate] = []
+        self.routine: GraspRoutine = GraspRoutine(cfg.grasp)
         self._next_detect_s = 0.0
         self.detect_period_s = 0.2  # the detector runs at 5 Hz, as the paper's YOLO did
-        self._allowed: set[str] = set()
-        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand position when it last qualified
-        self.target: ObjectEstimate | None = None
 
     def observe(self, now_s: float, body_T_hand: Pose) -> None:
         """Refresh the detected objects (rate-limited), while the hand looks down at the table."""
@@ -80,49 +175,14 @@ class SimAutonomy:
                 estimates.append(estimate)
         self.estimates = estimates
 
-    def object_under_hand(self, body_T_hand: Pose) -> ObjectEstimate | None:
-        """The best-ranked object within ``grasp.over_object_radius_m`` (horizontally) below the hand."""
-        p = body_T_hand.translation
-        radius = self.cfg.grasp.over_object_radius_m
-        for e in self.estimates:
-            if np.linalg.norm(e.p_top_body[:2] - p[:2]) < radius and e.p_top_body[2] < p[2]:
-                return e
-        return None
-
     def sync_safety(self, safety: SafetyLayer, grasp_target: ObjectEstimate | None,
                     body_T_hand: Pose | None = None) -> None:
         """Tell the safety layer where the objects are, and which ones the gripper may touch.
 
-        The simulation knows the objects' poses; on a real robot they would come from perception. The
-        gripper may touch the object it holds, the grasp target while grasping, and (the operator grasping by
-        hand) an object right below or between the jaws: within ``grasp.over_object_radius_m`` horizontally.
-        Every other object stays an obstacle.
+        The simulation knows the objects' poses; on a real robot they would come from perception.
         """
         poses = {name: self.robot.object_pose(name) for name in self.robot.object_names}
-        for name, pose in poses.items():
-            safety.set_object_pose(name, pose)
-        held = self.robot.held_object()
-        allowed = {held} if held else set()
-        if grasp_target is not None:
-            allowed.add(min(poses, key=lambda n: float(np.linalg.norm(
-                poses[n].translation[:2] - grasp_target.p_top_body[:2]))))
-        if body_T_hand is not None:
-            p = body_T_hand.translation
-            radius = self.cfg.grasp.over_object_radius_m
-            allowed.update(n for n, pose in poses.items()
-                           if np.linalg.norm(pose.translation[:2] - p[:2]) < radius)
-            # An object stays allowed until the hand is RELEASE_CLEAR_M from where it last qualified: a released
-            # (or toppled) object is still between the jaws until the hand has backed off.
-            for name in allowed:
-                self._sticky[name] = p.copy()
-            for name, p_last in list(self._sticky.items()):
-                if float(np.linalg.norm(p - p_last)) < RELEASE_CLEAR_M:
-                    allowed.add(name)
-                else:
-                    del self._sticky[name]
-        if allowed != self._allowed:
-            self._allowed = allowed
-            safety.set_allowed_contacts(sorted(allowed))
+        self._sync_objects(safety, poses, self.robot.held_object(), grasp_target, body_T_hand)
 
     def start(self, estimate: ObjectEstimate, now_s: float) -> None:
         """Plan the grasp of a located object and start the routine."""
@@ -153,7 +213,7 @@ class TeleopLoop:
     """
 
     def __init__(self, cfg: Config, pipeline: PerceptionPipeline, controller: SharedController,
-                 safety: SafetyLayer, autonomy: SimAutonomy | None = None) -> None:
+                 safety: SafetyLayer, autonomy: Autonomy | None = None) -> None:
         self.cfg = cfg
         self.pipeline = pipeline
         self.controller = controller

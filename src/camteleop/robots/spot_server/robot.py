@@ -80,6 +80,9 @@ class SimSpotOptions:
         arm_position_tolerance_m: Hand closer than this to a pose goal (after its duration) is done.
         arm_joint_tolerance_rad: Joints closer than this to a joint goal are done.
         stall_after_s: A goal not reached this long after its trajectory ended has stalled.
+        reset_objects_on_acquire: Each client that acquires the free body lease finds the objects back where the
+            scene puts them (a new session gets a fresh table, so a demo can run one mode after the other on
+            one server). A simulator's convenience; a real robot's world stays as it is.
     """
 
     sim: SimConfig = field(default_factory=SimConfig)
@@ -95,6 +98,7 @@ class SimSpotOptions:
     arm_position_tolerance_m: float = 0.015
     arm_joint_tolerance_rad: float = 0.03
     stall_after_s: float = 2.0
+    reset_objects_on_acquire: bool = False
 
     def __post_init__(self) -> None:
         for name in ("control_rate_hz", "joint_speed_rad_s", "lease_stale_after_s", "stall_after_s",
@@ -372,6 +376,25 @@ class SimulatedSpot:
     def robot_time_s(self) -> float:
         """The robot clock: host wall clock plus ``clock_offset_s``."""
         return time.time() + self.options.clock_offset_s
+
+    def reset_objects(self) -> None:
+        """Put every graspable object back at its initial pose, at rest (the arm stays where it is)."""
+
+        def reset(sim: SimRobot) -> None:
+            import mujoco
+
+            model, data = sim.model, sim.data
+            for name in sim.object_names:
+                body = model.body(f"obj_{name}")
+                for j in range(int(body.jntadr[0]), int(body.jntadr[0] + body.jntnum[0])):
+                    q, d = int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+                    nq, nv = (7, 6) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else (1, 1)
+                    data.qpos[q:q + nq] = model.qpos0[q:q + nq]
+                    data.qvel[d:d + nv] = 0.0
+            mujoco.mj_forward(model, data)
+
+        self.call(reset)
+        log.info("simulated Spot: objects reset to the scene's initial poses")
 
     # ---- physics thread ----------------------------------------------------------------------------------
 

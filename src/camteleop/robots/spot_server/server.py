@@ -31,6 +31,7 @@ from bosdyn.api import (
     robot_id_service_pb2_grpc,
     robot_state_service_pb2_grpc,
     time_sync_service_pb2_grpc,
+    world_object_service_pb2_grpc,
 )
 
 from camteleop.errors import CamTeleopError, InvalidInputError
@@ -51,6 +52,7 @@ from camteleop.robots.spot_server.services import (
     RobotStateServicer,
     TimeSyncServicer,
     Users,
+    WorldObjectServicer,
 )
 
 log = logging.getLogger(__name__)
@@ -219,7 +221,9 @@ class SimSpotServer:
         robot_id_service_pb2_grpc.add_RobotIdServiceServicer_to_server(RobotIdServicer("sim-spot-0001"), server)
         time_sync_service_pb2_grpc.add_TimeSyncServiceServicer_to_server(TimeSyncServicer(robot.robot_time_s),
                                                                           server)
-        lease_service_pb2_grpc.add_LeaseServiceServicer_to_server(LeaseServicer(leases, self.username), server)
+        reset = robot.reset_objects if robot.options.reset_objects_on_acquire else None
+        lease_service_pb2_grpc.add_LeaseServiceServicer_to_server(LeaseServicer(leases, self.username, reset),
+                                                                  server)
         estop_service_pb2_grpc.add_EstopServiceServicer_to_server(EstopServicer(robot.estop), server)
         power_service_pb2_grpc.add_PowerServiceServicer_to_server(PowerServicer(robot, leases), server)
         robot_state_service_pb2_grpc.add_RobotStateServiceServicer_to_server(RobotStateServicer(robot), server)
@@ -228,6 +232,7 @@ class SimSpotServer:
         image_service_pb2_grpc.add_ImageServiceServicer_to_server(ImageServicer(robot, k), server)
         manipulation_api_service_pb2_grpc.add_ManipulationApiServiceServicer_to_server(
             ManipulationServicer(robot, leases, self.picks, k, self._grasp_timeout_s), server)
+        world_object_service_pb2_grpc.add_WorldObjectServiceServicer_to_server(WorldObjectServicer(robot), server)
 
     def stop(self, grace_s: float = 0.5) -> None:
         """Stop serving (in-flight RPCs get ``grace_s``) and stop the robot (idempotent)."""

@@ -43,6 +43,8 @@ from bosdyn.api import (
     robot_state_service_pb2_grpc,
     time_sync_pb2,
     time_sync_service_pb2_grpc,
+    world_object_pb2,
+    world_object_service_pb2_grpc,
 )
 from bosdyn.client.frame_helpers import get_a_tform_b
 
@@ -77,6 +79,9 @@ log = logging.getLogger(__name__)
 
 HAND_COLOR_SOURCE = "hand_color_image"
 HAND_DEPTH_SOURCE = "hand_depth_in_hand_color_frame"
+#: The simulation's stand-in for onboard segmentation: per pixel 1 + the index of the scene object seen there
+#: (in ``SceneSpec.objects`` order), 0 for anything else; 16-bit greyscale. A real Spot has no such source.
+HAND_SEGMENTATION_SOURCE = "hand_segmentation_image"
 DEPTH_SCALE = 1000.0  # depth image units per metre (millimetres)
 
 
@@ -199,6 +204,7 @@ SERVICES: dict[str, str] = {
     "robot-command": "bosdyn.api.RobotCommandService",
     "image": "bosdyn.api.ImageService",
     "manipulation": "bosdyn.api.ManipulationApiService",
+    "world-objects": "bosdyn.api.WorldObjectService",
 }
 
 
@@ -283,15 +289,20 @@ class TimeSyncServicer(time_sync_service_pb2_grpc.TimeSyncServiceServicer):  # t
 class LeaseServicer(lease_service_pb2_grpc.LeaseServiceServicer):  # type: ignore[misc]
     """Acquire, take, return, retain and list the body lease."""
 
-    def __init__(self, leases: LeaseAuthority, username: str) -> None:
+    def __init__(self, leases: LeaseAuthority, username: str,
+                 on_acquire: Callable[[], None] | None = None) -> None:
         self._leases, self._username = leases, username
+        self._on_acquire = on_acquire
 
     def _owner(self, request: Any) -> Any:
         return lease_pb2.LeaseOwner(client_name=request.header.client_name, user_name=self._username)
 
     def AcquireLease(self, request: Any, context: Any) -> Any:
-        """Serve the ``AcquireLease`` RPC."""
-        return self._leases.acquire(request.resource, self._owner(request))
+        """Serve the ``AcquireLease`` RPC (a free lease acquired starts a new client session: ``on_acquire``)."""
+        resp = self._leases.acquire(request.resource, self._owner(request))
+        if resp.status == resp.STATUS_OK and self._on_acquire is not None:
+            self._on_acquire()
+        return resp
 
     def TakeLease(self, request: Any, context: Any) -> Any:
         """Serve the ``TakeLease`` RPC."""
@@ -640,10 +651,17 @@ def _fill_feedback(fb: Any, rec: CommandRecord) -> None:
 
 
 class ImageServicer(image_service_pb2_grpc.ImageServiceServicer):  # type: ignore[misc]
-    """The hand camera: ``hand_color_image`` (JPEG or RGB) and ``hand_depth_in_hand_color_frame`` (16-bit mm)."""
+    """The hand camera, all sources from one capture.
+
+    ``hand_color_image`` (JPEG or RGB), ``hand_depth_in_hand_color_frame`` (16-bit mm) and
+    ``hand_segmentation_image`` (16-bit object ids, see :data:`HAND_SEGMENTATION_SOURCE`).
+    """
+
+    SOURCES = (HAND_COLOR_SOURCE, HAND_DEPTH_SOURCE, HAND_SEGMENTATION_SOURCE)
 
     def __init__(self, spot: SimulatedSpot, intrinsics: Intrinsics) -> None:
         self._spot, self._k = spot, intrinsics
+        self._object_lut: np.ndarray | None = None  # geom id -> 1 + object index (0: not an object)
 
     def _source(self, name: str) -> Any:
         src = image_pb2.ImageSource(name=name, cols=self._k.width, rows=self._k.height)
@@ -654,30 +672,46 @@ class ImageServicer(image_service_pb2_grpc.ImageServiceServicer):  # type: ignor
             src.image_type = src.IMAGE_TYPE_VISUAL
             src.pixel_formats.append(image_pb2.Image.PIXEL_FORMAT_RGB_U8)
             src.image_formats.extend([image_pb2.Image.FORMAT_JPEG, image_pb2.Image.FORMAT_RAW])
-        else:
+        elif name == HAND_DEPTH_SOURCE:
             src.image_type = src.IMAGE_TYPE_DEPTH
             src.depth_scale = DEPTH_SCALE
             src.pixel_formats.append(image_pb2.Image.PIXEL_FORMAT_DEPTH_U16)
+            src.image_formats.append(image_pb2.Image.FORMAT_RAW)
+        else:
+            src.image_type = src.IMAGE_TYPE_UNKNOWN
+            src.pixel_formats.append(image_pb2.Image.PIXEL_FORMAT_GREYSCALE_U16)
             src.image_formats.append(image_pb2.Image.FORMAT_RAW)
         return src
 
     def ListImageSources(self, request: Any, context: Any) -> Any:
         """Serve the ``ListImageSources`` RPC."""
-        return image_pb2.ListImageSourcesResponse(image_sources=[self._source(HAND_COLOR_SOURCE),
-                                                                 self._source(HAND_DEPTH_SOURCE)])
+        return image_pb2.ListImageSourcesResponse(image_sources=[self._source(n) for n in self.SOURCES])
+
+    def _object_ids(self, sim: Any) -> np.ndarray:
+        """Per pixel of the hand camera: 1 + the scene object's index, 0 elsewhere (runs in the physics thread)."""
+        if self._object_lut is None:
+            index = {o.name: i + 1 for i, o in enumerate(sim.scene.objects)}
+            lut = np.zeros(int(sim.model.ngeom) + 1, dtype=np.uint16)  # the last entry: background (-1)
+            for geom, name in sim.object_geoms().items():
+                lut[geom] = index[name]
+            self._object_lut = lut
+        geoms = sim.render_segmentation("hand")
+        return np.asarray(self._object_lut[np.where(geoms >= 0, geoms, -1)])
 
     def GetImage(self, request: Any, context: Any) -> Any:
         """Serve the ``GetImage`` RPC."""
         resp = image_pb2.GetImageResponse()
         if not request.image_requests:
             return _invalid(resp, "no image requested")
-        want_depth = any(r.image_source_name == HAND_DEPTH_SOURCE for r in request.image_requests)
+        wanted = {r.image_source_name for r in request.image_requests}
+        want_depth, want_ids = HAND_DEPTH_SOURCE in wanted, HAND_SEGMENTATION_SOURCE in wanted
 
-        def capture(sim: Any) -> tuple[Any, Any, Pose, Pose]:
+        def capture(sim: Any) -> tuple[Any, Any, Any, Pose, Pose]:
             rgb, depth = sim.render("hand", depth=want_depth)
-            return rgb, depth, sim.state().body_T_hand, sim.body_T_camera("hand")
+            ids = self._object_ids(sim) if want_ids else None
+            return rgb, depth, ids, sim.state().body_T_hand, sim.body_T_camera("hand")
 
-        rgb, depth_m, body_T_hand, body_T_camera = self._spot.call(capture)
+        rgb, depth_m, ids, body_T_hand, body_T_camera = self._spot.call(capture)
         snap = self._spot.snapshot()
         tree = self._spot.frame_tree(snap)
         tree["hand"] = ("body", body_T_hand)  # the hand where the image was taken
@@ -685,17 +719,17 @@ class ImageServicer(image_service_pb2_grpc.ImageServiceServicer):  # type: ignor
         transforms = tree_to_proto(tree)
         for req in request.image_requests:
             out = resp.image_responses.add()
-            out.status = self._encode(req, out, rgb, depth_m)
+            out.status = self._encode(req, out, rgb, depth_m, ids)
             out.shot.acquisition_time.CopyFrom(timestamp(snap.t_robot_s))
             out.shot.transforms_snapshot.CopyFrom(transforms)
             out.shot.frame_name_image_sensor = HAND_CAMERA_FRAME
         return resp
 
-    def _encode(self, req: Any, out: Any, rgb: Any, depth_m: Any) -> int:
+    def _encode(self, req: Any, out: Any, rgb: Any, depth_m: Any, ids: Any) -> int:
         ir = image_pb2.ImageResponse
         fmt = image_pb2.Image
         name = req.image_source_name
-        if name not in (HAND_COLOR_SOURCE, HAND_DEPTH_SOURCE):
+        if name not in self.SOURCES:
             return int(ir.STATUS_UNKNOWN_CAMERA)
         out.source.CopyFrom(self._source(name))
         if req.resize_ratio not in (0.0, 1.0):
@@ -718,14 +752,48 @@ class ImageServicer(image_service_pb2_grpc.ImageServiceServicer):  # type: ignor
             else:
                 return int(ir.STATUS_UNSUPPORTED_IMAGE_FORMAT_REQUESTED)
             return int(ir.STATUS_OK)
-        if req.pixel_format not in (fmt.PIXEL_FORMAT_UNKNOWN, fmt.PIXEL_FORMAT_DEPTH_U16):
+        want_pixels = fmt.PIXEL_FORMAT_DEPTH_U16 if name == HAND_DEPTH_SOURCE else fmt.PIXEL_FORMAT_GREYSCALE_U16
+        if req.pixel_format not in (fmt.PIXEL_FORMAT_UNKNOWN, want_pixels):
             return int(ir.STATUS_UNSUPPORTED_PIXEL_FORMAT_REQUESTED)
         if req.image_format not in (fmt.FORMAT_UNKNOWN, fmt.FORMAT_RAW):
             return int(ir.STATUS_UNSUPPORTED_IMAGE_FORMAT_REQUESTED)
+        image.pixel_format, image.format = want_pixels, fmt.FORMAT_RAW
+        if name == HAND_SEGMENTATION_SOURCE:
+            image.data = np.ascontiguousarray(ids, dtype="<u2").tobytes()
+            return int(ir.STATUS_OK)
         mm = np.nan_to_num(depth_m * DEPTH_SCALE, nan=0.0, posinf=0.0)
-        image.pixel_format, image.format = fmt.PIXEL_FORMAT_DEPTH_U16, fmt.FORMAT_RAW
         image.data = np.clip(np.round(mm), 0, 65535).astype("<u2").tobytes()
         return int(ir.STATUS_OK)
+
+
+class WorldObjectServicer(world_object_service_pb2_grpc.WorldObjectServiceServicer):  # type: ignore[misc]
+    """``ListWorldObjects``: the scene's graspable objects where the simulation has them.
+
+    A real Spot lists what its perception tracks (fiducials, docks, ...), never our objects; the simulated one
+    lists each object as a world object named after it (no type filter applies), whose frame (the same name) sits at the
+    centre of the object's base in the snapshot's ``body`` frame. It is the simulation's truth, for the demo's
+    report of what was placed; the control side never reads it.
+    """
+
+    def __init__(self, spot: SimulatedSpot) -> None:
+        self._spot = spot
+
+    def ListWorldObjects(self, request: Any, context: Any) -> Any:
+        """Serve the ``ListWorldObjects`` RPC."""
+        resp = world_object_pb2.ListWorldObjectResponse()
+        poses = self._spot.call(lambda sim: [(n, sim.object_pose(n)) for n in sim.object_names])
+        snap = self._spot.snapshot()
+        tree = self._spot.frame_tree(snap)
+        for i, (name, body_T_object) in enumerate(poses):
+            obj = resp.world_objects.add(id=i + 1, name=name)
+            obj.acquisition_time.CopyFrom(timestamp(snap.t_robot_s))
+            obj.transforms_snapshot.CopyFrom(tree_to_proto({**tree, name: ("body", body_T_object)}))
+        return resp
+
+    def MutateWorldObjects(self, request: Any, context: Any) -> Any:
+        """Serve the ``MutateWorldObjects`` RPC (not supported)."""
+        return _invalid(world_object_pb2.MutateWorldObjectResponse(), "the simulated Spot's world objects are "
+                                                                      "read-only")
 
 
 # ---- manipulation -----------------------------------------------------------------------------------------
@@ -792,6 +860,7 @@ __all__ = [
     "DEPTH_SCALE",
     "HAND_COLOR_SOURCE",
     "HAND_DEPTH_SOURCE",
+    "HAND_SEGMENTATION_SOURCE",
     "SERVICES",
     "AuthServicer",
     "DirectoryServicer",
@@ -805,6 +874,7 @@ __all__ = [
     "RobotStateServicer",
     "TimeSyncServicer",
     "Users",
+    "WorldObjectServicer",
     "decode_arm",
     "pose_from_proto",
     "pose_to_proto",
