@@ -66,21 +66,23 @@ class SpotGraspRun:
         self._status = GraspStatus.IDLE
         self._future: concurrent.futures.Future[GraspOutcome] | None = None
         self._now_s = 0.0
+        self._lock = threading.Lock()  # the loop and the virtual operator's view (camera thread) both ask
 
     @property
     def status(self) -> GraspStatus:
         """The grasp as the shared controller sees it (finishes when the background grasp has ended)."""
-        future = self._future
-        if self._status is GraspStatus.RUNNING and future is not None and future.done():
-            self._future = None
-            try:
-                self.outcome = future.result()
-            except SpotError as exc:  # a fault during the grasp: the robot's state says what
-                self.outcome = GraspOutcome(False, "error", str(exc), 0.0)
-            ok = self.outcome.succeeded
-            self._finish(GraspStatus.SUCCEEDED if ok else GraspStatus.FAILED, self._now_s,
-                         f"{self.outcome.state}: {self.outcome.message}")
-        return self._status
+        with self._lock:
+            future = self._future
+            if self._status is GraspStatus.RUNNING and future is not None and future.done():
+                self._future = None
+                try:
+                    self.outcome = future.result()
+                except SpotError as exc:  # a fault during the grasp: the robot's state says what
+                    self.outcome = GraspOutcome(False, "error", str(exc), 0.0)
+                ok = self.outcome.succeeded
+                self._finish(GraspStatus.SUCCEEDED if ok else GraspStatus.FAILED, self._now_s,
+                             f"{self.outcome.state}: {self.outcome.message}")
+            return self._status
 
     @property
     def running(self) -> bool:

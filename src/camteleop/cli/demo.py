@@ -5,6 +5,10 @@ an ArUco board; the whole system runs as it would live (calibration, wrist and h
 shared control, the grasp routine, the safety layer) against the simulated Spot, on simulated time. Writes
 ``DIR/report.json``, ``DIR/report.html`` with its plots and, with ``--video``, ``DIR/demo_<mode>.mp4``.
 
+``--robot spot --hostname H --port P [--ca-cert FILE]`` runs the same task live, on wall time, against a Spot (in
+practice ``camteleop sim-spot``; credentials from ``BOSDYN_CLIENT_USERNAME``/``BOSDYN_CLIENT_PASSWORD`` or a
+prompt); the report says which objects the robot's world object service has in the box.
+
 ``--perception-only`` runs just the camera half on the scripted operator and scores it against the truth
 (``report.json``, ``observations.jsonl``, ``wrist.png``).
 """
@@ -16,11 +20,14 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
 from camteleop.cli._common import add_config_args, config_from_args
+
+if TYPE_CHECKING:
+    from camteleop.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +40,12 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor, tracker and detector noise")
     p.add_argument("--mode", choices=("manual", "semi", "both"), default="both", help="which mode(s) to run")
     p.add_argument("--scenario", default="paper", help="paper (two objects), short (one object) or cluttered")
-    p.add_argument("--video", action="store_true", help="also write an annotated video per mode")
+    p.add_argument("--video", action="store_true", help="also write an annotated video per mode (--robot sim)")
+    p.add_argument("--robot", choices=("sim", "spot"), default="sim",
+                   help="sim: the in-process simulation on simulated time (default); spot: live against a Spot")
+    p.add_argument("--hostname", help="Spot's address (--robot spot; default spot.hostname)")
+    p.add_argument("--port", type=int, help="Spot's secure gRPC port (--robot spot; default spot.port)")
+    p.add_argument("--ca-cert", metavar="FILE", help="CA certificate of the robot (--robot spot; default spot.ca_cert)")
     p.add_argument("--perception-only", action="store_true",
                    help="only the camera half, scored against the scripted truth")
     p.set_defaults(func=run)
@@ -47,12 +59,40 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     modes = MODES if args.mode == "both" else (args.mode,)
+    if args.robot == "spot":
+        return _on_spot(args, cfg, modes)
     report = run_demo(cfg, modes, args.scenario, args.seed, args.out, args.video)
+    return _summarise(report, args.out)
+
+
+def _on_spot(args: argparse.Namespace, cfg: Config, modes: tuple[str, ...]) -> int:
+    """The demo live against Spot; a robot that cannot be reached or started is one line and exit status 2."""
+    import dataclasses
+
+    from camteleop.robots.spot import SpotError
+    from camteleop.teleop.spot_demo import run_spot_demo
+
+    if args.video:
+        log.warning("--video is not recorded with --robot spot (the robot's camera view is on the robot)")
+    spot = cfg.spot
+    spot = dataclasses.replace(spot, hostname=args.hostname or spot.hostname,
+                               port=args.port if args.port is not None else spot.port,
+                               ca_cert=args.ca_cert or spot.ca_cert)
+    cfg = dataclasses.replace(cfg, spot=spot)
+    try:
+        report = run_spot_demo(cfg, modes, args.scenario, args.seed, args.out)
+    except SpotError as exc:
+        log.error("demo --robot spot: %s", exc)
+        return 2
+    return _summarise(report, args.out)
+
+
+def _summarise(report: dict[str, Any], out: Path) -> int:
     for mode, summary in report["modes"].items():
         log.info("%s: %d/%d objects placed in %.1f s; end-effector error mean %s m; latency p50 %s ms", mode,
                  summary["objects_placed"], summary["objects_total"], summary["duration_s"],
                  summary["ee_error_m"]["mean"], summary["latency_ms"]["p50"])
-    log.info("report: %s", args.out / "report.html")
+    log.info("report: %s", out / "report.html")
     failed = [name for name, ok in report["goals"].items() if not ok]
     if failed:
         log.error("demo goals not met: %s", ", ".join(failed))

@@ -24,8 +24,10 @@ from camteleop.config import Config
 from camteleop.control.mapping import axis_matrix
 from camteleop.control.shared import SharedController
 from camteleop.errors import ConfigError
+from camteleop.geometry import Pose
 from camteleop.perception.pipeline import PerceptionPipeline
 from camteleop.perception.session import calibration_for
+from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.sim import SimRobot
 from camteleop.robots.spot_model import BODY_HEIGHT_M
 from camteleop.safety.filter import SafetyLayer
@@ -73,12 +75,19 @@ def demo_config(cfg: Config) -> Config:
 
 
 def _placed(robot: SimRobot, names: tuple[str, ...]) -> list[str]:
-    box = next(o for o in robot.scene.obstacles if o.kind == "storage_box")
+    return placed_objects(robot.scene, {name: robot.object_pose(name) for name in names}, names)
+
+
+def placed_objects(scene: SceneSpec, body_T_objects: dict[str, Pose], names: tuple[str, ...]) -> list[str]:
+    """The objects among ``names`` whose pose (body frame) is inside the scene's storage box."""
+    box = next(o for o in scene.obstacles if o.kind == "storage_box")
     floor = next(s for s in box.shapes if s.part == "floor")
     hx, hy = floor.size[0], floor.size[1]
     out = []
     for name in names:
-        p_world = robot.object_pose(name).translation + np.array([0.0, 0.0, BODY_HEIGHT_M])
+        if name not in body_T_objects:
+            continue
+        p_world = body_T_objects[name].translation + np.array([0.0, 0.0, BODY_HEIGHT_M])
         d = p_world[:2] - np.asarray(box.pos_m[:2])
         if abs(d[0]) < hx and abs(d[1]) < hy and p_world[2] < box.pos_m[2] + 0.2:
             out.append(name)
