@@ -384,7 +384,8 @@ def test_planned_command_goes_around_the_post(layer: SafetyLayer, robot: SimRobo
     goal_q = np.array((1.5, -1.83, 2.2, 0.0, -0.74, 0.0))
     goal = layer.ik.hand_pose(goal_q)
     run = Run(layer, robot, PhysicsClearance(robot))
-    run.ticks(600, lambda t: cmd(t, goal.translation, goal.rotation, mode="full", planned=True))
+    # 10 s: the planned move runs at half speed or less where it passes close to the post.
+    run.ticks(1000, lambda t: cmd(t, goal.translation, goal.rotation, mode="full", planned=True))
     assert any(d.planning for d in run.decisions)
     assert layer.counters.planning_failed == 0
     hand = robot.state().body_T_hand

@@ -71,6 +71,8 @@ SAME_TARGET_M, SAME_TARGET_RAD = 0.02, math.radians(5.0)
 #: goal (from the hand); closer, the collision-aware IK follows (a moving operator would otherwise replan at
 #: the camera's rate, and every plan starts and ends at rest).
 REPLAN_M, REPLAN_RAD = 0.10, math.radians(20.0)
+#: Planned moves slow down near obstacles as IK steps do, but to no less than this share of their timed speed.
+PLAN_MIN_SCALE = 0.5
 #: Speed checks allow this relative slack for the IK's linearisation.
 SPEED_SLACK = 1.02
 #: Planned paths keep the IK's collision margins less this, metres.
@@ -215,6 +217,7 @@ class _Plan:
     reengage: bool
     gripper: float
     t_s: float = 0.0  # trajectory time reached (it runs slower than the clock where the hand would be too fast)
+    clearance_m: float = math.inf  # clearance of the last sample sent (time runs slower near obstacles)
 
 
 @dataclass
@@ -703,12 +706,13 @@ class SafetyLayer:
         """The next trajectory sample, one tick on, or less where the hand would exceed its speed limits.
 
         The trajectory is timed in joint space; near full extension a joint speed moves the hand fast, so time
-        runs slower there (the path, and so its collision check, is unchanged).
+        runs slower there (the path, and so its collision check, is unchanged). Near obstacles it runs slower
+        as the IK's steps do (servos lag less behind a slow command, so the arm itself keeps to the checked path).
         """
         cfg, s = self.config, self._s
         assert s.hand_cmd is not None
         step_m, step_rad = cfg.max_linear_speed_m_s * self.dt_s, cfg.max_angular_speed_rad_s * self.dt_s
-        dt = self.dt_s
+        dt = self.dt_s * max(PLAN_MIN_SCALE, self.ik.speed_scale(plan.clearance_m - cfg.collision_margin_m))
         for _ in range(3):  # the hand's displacement is nearly linear in dt: this converges at once
             t = min(plan.t_s + dt, plan.trajectory.duration_s)
             q = np.asarray(plan.trajectory.sample(t))
@@ -741,6 +745,7 @@ class SafetyLayer:
         s.hand_cmd, s.hand_pose = hand, hand_pose
         s.dq_prev = np.zeros(NUM_ARM_JOINTS)  # the trajectory rests at its waypoints and at its end
         plan.t_s = t
+        plan.clearance_m = report.min_distance_m
         done = t >= plan.trajectory.duration_s
         if done:
             s.plan = None
