@@ -1,0 +1,94 @@
+"""``camteleop demo --robot spot`` against the simulated Spot: real bosdyn-client, real TLS, loopback only.
+
+The short scenario (the chips can into the box) runs live on wall time through the CLI, once per mode, on one
+in-process server that resets its objects for each new lease holder; which objects ended in the box comes from
+the server's world object service, as it would for a separate ``camteleop sim-spot``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+
+import pytest
+
+pytest.importorskip("bosdyn.client")
+pytest.importorskip("mujoco")
+
+from camteleop.cli import main
+from camteleop.config import SimConfig
+from camteleop.robots.spot_server import SimSpotOptions, SimSpotServer
+
+PASSWORD = "correct horse"
+# 320 x 240 hand images: the software renderer shares two cores with the operator's view and the loop.
+OPTIONS = SimSpotOptions(sim=SimConfig(camera_width=320, camera_height=240), power_delay_s=0.1, stand_delay_s=0.1,
+                         reset_objects_on_acquire=True)
+
+
+@pytest.fixture(scope="module")
+def server():
+    with SimSpotServer(password=PASSWORD, options=OPTIONS) as srv:
+        yield srv
+
+
+@pytest.fixture
+def credentials(monkeypatch):
+    monkeypatch.setenv("BOSDYN_CLIENT_USERNAME", "user")
+    monkeypatch.setenv("BOSDYN_CLIENT_PASSWORD", PASSWORD)
+
+
+def demo_args(server: SimSpotServer, mode: str, out) -> list[str]:
+    return ["demo", "--robot", "spot", "--hostname", "127.0.0.1", "--port", str(server.port), "--ca-cert",
+            str(server.ca_cert), "--scenario", "short", "--mode", mode, "--out", str(out), "--set", "camera.fps=10"]
+
+
+@pytest.mark.parametrize("mode", ["manual", "semi"])
+def test_demo_on_spot_places_the_can(server, credentials, tmp_path, mode):
+    main(demo_args(server, mode, tmp_path))  # exit 1 only for unmet timing/accuracy goals: judged below
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert (tmp_path / "report.html").is_file()
+    summary = report["modes"][mode]
+    assert summary["placed"] == ["chips_can"], summary
+    assert report["success"]["overall"]
+    assert report["placed_source"].startswith("the robot's world object service")
+    assert report["robot"] == "spot"
+    live = report["live"][mode]
+    assert live["ticks"] > 0 and live["frames"] > 0
+    # Every command the safety layer refused was refused for a reason it checked (none here), and the robot
+    # never refused one (that would have latched a fault and stopped the run).
+    assert summary["commands"]["rejected"] == 0, summary["commands"]
+    assert live["safety"]["robot_unavailable"] == 0
+    if mode == "semi":
+        stages = [g["stage"] for g in summary["grasps"]]
+        assert "spot_grasp" in stages and stages[-1] == "succeeded", summary["grasps"]
+    # The server's own view agrees: the can is in the box.
+    assert server.robot.snapshot().stowed
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_demo_on_spot_unreachable_is_one_line_and_exit_2(credentials, tmp_path, caplog):
+    port = free_port()  # nothing listens there
+    with caplog.at_level(logging.ERROR):
+        code = main(["demo", "--robot", "spot", "--hostname", "127.0.0.1", "--port", str(port), "--scenario", "short",
+                     "--mode", "manual", "--out", str(tmp_path), "--set", "spot.rpc_timeout_s=0.5"])
+    assert code == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "\n" not in errors[0], errors
+    assert f"127.0.0.1:{port}" in errors[0] and "reach" in errors[0], errors[0]
+    assert not (tmp_path / "report.json").exists()
+
+
+def test_demo_on_spot_wrong_password_exit_2(server, monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("BOSDYN_CLIENT_USERNAME", "user")
+    monkeypatch.setenv("BOSDYN_CLIENT_PASSWORD", "wrong")
+    with caplog.at_level(logging.ERROR):
+        code = main(demo_args(server, "manual", tmp_path))
+    assert code == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "refused the login" in errors[0], errors
