@@ -24,9 +24,10 @@ HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
 RELEASE_GAP_M = 0.03  # the held object's bottom above the box floor when the operator opens the hand ...
 RIM_CLEARANCE_M = 0.05  # ... but the hand stays this far above the box's walls, so the opening jaw misses them
-#: Where in the box each object goes, along the box's x axis from its centre (metres): an object released on
-#: top of one already there tips over and is thrown out.
-BOX_SLOTS_M = (0.10, -0.04)
+#: Where in the box the hand lets go of each object, (x, y) from the box's centre in metres: an object
+#: released on top of one already there tips over and is thrown out, and towards the robot's side of the box
+#: the opening jaw (it swings away from the shoulder) has room before the far wall.
+BOX_SLOTS_M = ((0.10, 0.05), (-0.04, 0.07))
 #: Room a person leaves between the fixed jaw and the object when aiming by hand (the routine leaves
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
 #: neck stops on it.
@@ -54,7 +55,7 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
 
     The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
     """
-    box = _box_floor_body(scene) + np.array([BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0, 0.0])
+    box = _box_floor_body(scene) + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
     obstacle = next(o for o in scene.obstacles if o.kind == "storage_box")
     rim_z = obstacle.pos_m[2] + max(s.pos_m[2] + s.size[2] for s in obstacle.shapes) - BODY_HEIGHT_M
     hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
