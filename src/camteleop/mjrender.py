@@ -87,6 +87,9 @@ class OffscreenRenderer:
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        # One pass gives colour and depth only without a skybox: it is drawn inside the far plane, so its depth
+        # would read as a surface (mujoco.Renderer's depth pass leaves it out).
+        self._one_pass = not bool(np.any(np.asarray(model.tex_type) == int(mujoco.mjtTexture.mjTEXTURE_SKYBOX)))
 
     def render(self, data: Any, camera: str | int,
                depth: bool = False) -> tuple[NDArray[np.uint8], NDArray[np.float32] | None]:
@@ -95,7 +98,15 @@ class OffscreenRenderer:
         r.update_scene(data, camera=camera)
         if not depth:
             return r.render(), None
-        rgb, depth_m = self._render_both()
+        if self._one_pass:
+            rgb, depth_m = self._render_both()
+        else:
+            rgb = r.render()
+            r.enable_depth_rendering()
+            try:
+                depth_m = r.render().astype(np.float32, copy=False)
+            finally:
+                r.disable_depth_rendering()
         far_m = self._model.vis.map.zfar * self._model.stat.extent
         depth_m[depth_m >= 0.999 * far_m] = np.nan
         return rgb, depth_m
