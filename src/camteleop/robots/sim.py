@@ -430,13 +430,14 @@ class SimRobot(RobotBackend):
             return None
         geoms = data.contact.geom[:n]
         obj, side = self._geom_obj[geoms], self._geom_side[geoms]
-        touching: dict[int, set[int]] = {}
-        for k in range(2):
-            mask = (side[:, k] > 0) & (obj[:, 1 - k] >= 0)
-            for o, s in zip(obj[mask, 1 - k], side[mask, k], strict=True):
-                touching.setdefault(int(o), set()).add(int(s))
+        touching: dict[int, int] = {}  # object -> bits of the jaw sides touching it (1: fixed pads, 2: finger)
+        for i in np.flatnonzero(side.any(axis=1)).tolist():  # the few contacts of the jaws
+            for k in range(2):
+                if side[i, k] and obj[i, 1 - k] >= 0:
+                    o = int(obj[i, 1 - k])
+                    touching[o] = touching.get(o, 0) | int(side[i, k])
         for o, sides in touching.items():
-            if sides == {1, 2}:
+            if sides == 3:
                 return self._object_names[o]
         return None
 
