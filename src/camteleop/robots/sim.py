@@ -13,6 +13,7 @@ import importlib
 import logging
 import math
 import os
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +43,9 @@ from camteleop.robots.spot_model import BODY_HEIGHT_M, WORLD_T_BODY, geom_group
 from camteleop.types import Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
+
+#: Longest wait for the MuJoCo viewer to close its window, seconds.
+VIEWER_CLOSE_S = 5.0
 
 CAMERAS = ("scene", "hand")
 FAULTS = ("unresponsive", "estop")
@@ -157,6 +161,7 @@ class SimRobot(RobotBackend):
         self._data: Any = None
         self._renderer: OffscreenRenderer | None = None
         self._viewer: Any = None
+        self._viewer_threads: list[threading.Thread] = []
         self._held_at: tuple[float, str | None] = (math.nan, None)  # (sim time, held object) of the last state()
         self._fault: str | None = None
         self._seq = 0
@@ -206,7 +211,11 @@ class SimRobot(RobotBackend):
                 self._viewer.close()
             except Exception as exc:  # the viewer window may already be gone
                 log.debug("viewer close failed: %s", exc)
-            self._viewer = None
+            for thread in self._viewer_threads:
+                thread.join(timeout=VIEWER_CLOSE_S)
+                if thread.is_alive():
+                    log.warning("the MuJoCo viewer did not close within %.0f s", VIEWER_CLOSE_S)
+            self._viewer, self._viewer_threads = None, []
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -528,7 +537,11 @@ class SimRobot(RobotBackend):
             raise RobotError("no display for the MuJoCo viewer (DISPLAY/WAYLAND_DISPLAY unset); "
                              "set sim.viewer=false or run on a desktop")
         viewer = importlib.import_module("mujoco.viewer")
+        before = set(threading.enumerate())
         self._viewer = viewer.launch_passive(self._model, self._data)
+        # The viewer renders on a daemon thread of its own; disconnect waits for it to end, or it may still swap
+        # buffers of a destroyed window as the process exits (a GLX error or a segfault).
+        self._viewer_threads = [t for t in threading.enumerate() if t not in before]
 
     def _sync_viewer(self) -> None:
         if self._viewer.is_running():

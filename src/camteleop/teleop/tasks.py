@@ -32,6 +32,9 @@ BOX_SLOTS_M = ((0.10, 0.05), (-0.04, 0.07))
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
 #: neck stops on it.
 MANUAL_JAW_CLEARANCE_M = 0.02
+THIN_M, THIN_JAW_CLEARANCE_M = 0.05, 0.035  # objects narrower than THIN_M get THIN_JAW_CLEARANCE_M
+#: Where a person pauses the open jaws on the way down to a grasp: their tips a few centimetres above the object.
+JUST_ABOVE_M = np.array([0.0, 0.0, 0.08])
 
 G = Gesture
 
@@ -79,13 +82,19 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
     """One finger for manual mode; for each object: aim above it, descend, fist, carry, open palm."""
     phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.ONE, 1.0, "one finger: manual mode"),
                            MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
-    aim = dataclasses.replace(grasp, jaw_clearance_m=max(grasp.jaw_clearance_m, MANUAL_JAW_CLEARANCE_M))
     for slot, name in enumerate(objects):
-        plan = plan_topdown_grasp(name, _object_top_body(scene, name), OBJECT_MODELS[scene.object(name).label], aim)
+        model = OBJECT_MODELS[scene.object(name).label]
+        # Around a thin neck a person leaves more room than around a can.
+        room = MANUAL_JAW_CLEARANCE_M if model.width_m > THIN_M else THIN_JAW_CLEARANCE_M
+        aim = dataclasses.replace(grasp, jaw_clearance_m=max(grasp.jaw_clearance_m, room))
+        plan = plan_topdown_grasp(name, _object_top_body(scene, name), model, aim)
         yaw = shoulder_yaw_rad(plan.body_T_grasp.translation)
         phases += [
             MoveTo(plan.body_T_pregrasp.translation, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8),
-            MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.15,
+            # Stop with the jaws just above the object and line them up, then the last few centimetres.
+            MoveTo(plan.body_T_grasp.translation + JUST_ABOVE_M, yaw, G.OPEN_PALM, f"just above the {name}",
+                   speed_mps=0.15, hold_s=1.0),
+            MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.08,
                    hold_s=1.2),
             Show(G.FIST, 1.2, f"fist: close on the {name}"),
             *_carry_to_box(scene, name, plan.body_T_grasp.translation, yaw, G.FIST, slot),

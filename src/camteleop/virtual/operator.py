@@ -223,9 +223,12 @@ class VirtualOperator:
             return
         self.log.append((t_s, phase.label))
         log.debug("virtual operator: %s", phase.label)
-        self._start_marker = self._wrist.copy()
+        # A person keeps aiming off by what they saw the robot miss by, from one corrected move to the next
+        # (from just above an object down to it, say); anything else starts afresh.
+        if not (isinstance(phase, MoveTo) and phase.correct):
+            self._correction = np.zeros(3)
+        self._start_marker = self._wrist.copy() - self._correction
         self._yaw0 = self._yaw1
-        self._correction = np.zeros(3)
         if isinstance(phase, Show):
             phase._hold = (self._offset + self._scale * self._a @ self._wrist, self._yaw1)
         p_goal_body, yaw = phase.goal(view)
