@@ -147,7 +147,8 @@ def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticS
     last_gesture = None
     pending_latency: float | None = None
     truth = None
-    slow_since = 0.0
+    slow_since = catch_up_s = 0.0
+    max_speed = cfg.safety.max_linear_speed_m_s
     with tqdm(total=int(max_time_s), unit="s", desc=f"demo {run.mode}", file=sys.stderr, disable=None,
               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} sim s") as bar:
         while t < max_time_s and not operator.done:
@@ -187,13 +188,16 @@ def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticS
                 run.hand_body.append(state.body_T_hand.translation.copy())
                 cmd = record.command
                 if truth.speed_mps >= SETTLED_SPEED_M_S:
+                    # Still moving: once it stops, the arm needs the time to cover its lag at its speed limit.
                     slow_since = t
+                    catch_up_s = float(np.linalg.norm(run.target_true_body[-1] - run.hand_body[-1])) / max_speed
                 # The end-effector error is the steady-state error while the arm follows the operator: the
-                # operator has held still for a moment and the arm is not re-engaging (the lag behind a moving
-                # wrist and the slow catch-up after a loss are the speed limits' doing, plotted separately).
+                # operator has held still for a moment (and for as long as the arm needs to catch up at its speed
+                # limit) and the arm is not re-engaging (the lag behind a moving wrist and the slow catch-up after
+                # a loss are the speed limits' doing, plotted separately).
                 following = (cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
                              and decision.action == "follow" and not decision.clamped_workspace
-                             and not decision.converging and t - slow_since >= SETTLED_S)
+                             and not decision.converging and t - slow_since >= SETTLED_S + catch_up_s)
                 run.following.append(bool(following))
             robot.advance(dt)
             t += dt
