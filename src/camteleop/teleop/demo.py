@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from camteleop.autonomy.grasp import SHOULDER_BODY_M
-from camteleop.cameras.synthetic import SyntheticSource
+from camteleop.cameras.synthetic import FrameTruth, SyntheticSource
 from camteleop.config import Config
 from camteleop.control.mapping import axis_matrix
 from camteleop.control.shared import SharedController
@@ -33,9 +33,9 @@ from camteleop.robots.spot_model import BODY_HEIGHT_M
 from camteleop.safety.filter import SafetyLayer
 from camteleop.telemetry.overlay import VideoWriter, draw_overlay
 from camteleop.telemetry.report import RunLog
-from camteleop.teleop.loop import SimAutonomy, TeleopLoop
+from camteleop.teleop.loop import Autonomy, SimAutonomy, TeleopLoop, TickRecord
 from camteleop.teleop.tasks import manual_task, semi_task
-from camteleop.types import CommandSource
+from camteleop.types import CommandSource, ControlMode, OperatorObservation
 from camteleop.virtual.operator import OperatorView, VirtualOperator
 from camteleop.virtual.scene import SceneConfig
 from camteleop.virtual.trackers import ScriptedBodyTracker, ScriptedHandTracker
@@ -97,11 +97,7 @@ def placed_objects(scene: SceneSpec, body_T_objects: dict[str, Pose], names: tup
 def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path | None = None,
              max_time_s: float = 150.0) -> RunLog:
     """Run one mode of a scenario and return its log."""
-    if mode not in MODES:
-        raise ConfigError(f"--mode: {mode!r} is not allowed; choose one of {', '.join(MODES)} or both")
-    if scenario not in SCENARIOS:
-        raise ConfigError(f"--scenario: {scenario!r} is not allowed; choose one of {', '.join(SCENARIOS)}")
-    scene_name, objects = SCENARIOS[scenario]
+    scene_name, objects = scenario_objects(mode, scenario)
     cfg = demo_config(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, scene=scene_name)))
     cfg = dataclasses.replace(cfg, detection=dataclasses.replace(cfg.detection, seed=seed))
     run = RunLog(mode=mode, objects_total=len(objects))
@@ -125,30 +121,127 @@ def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path |
             _simulate(cfg, loop, robot, source, operator, run, video_dir, max_time_s)
             pipeline.close()
         run.objects_placed = _placed(robot, objects)
-        run.events = [(e.t_s, e.name, str(e.mode)) for e in controller.events]
-        if mode == "semi":
-            run.grasps = [{"t_s": round(t, 2), "stage": s, "why": w} for t, s, w in autonomy.routine.history]
-        counters = safety.counters
-        run.commands_rejected = counters.commands_rejected
-        run.commands_clamped = counters.commands_clamped
+        finish_run(run, controller, safety, autonomy)
     return run
+
+
+def scenario_objects(mode: str, scenario: str) -> tuple[str, tuple[str, ...]]:
+    """The scene and the objects to place of a scenario, after checking the mode and the scenario's names.
+
+    Raises:
+        ConfigError: Unknown mode or scenario.
+    """
+    if mode not in MODES:
+        raise ConfigError(f"--mode: {mode!r} is not allowed; choose one of {', '.join(MODES)} or both")
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"--scenario: {scenario!r} is not allowed; choose one of {', '.join(SCENARIOS)}")
+    return SCENARIOS[scenario]
+
+
+def finish_run(run: RunLog, controller: SharedController, safety: SafetyLayer, autonomy: Autonomy) -> None:
+    """Copy the controller's events, the grasps (semi-autonomous mode) and the safety counters into the log."""
+    run.events = [(e.t_s, e.name, str(e.mode)) for e in controller.events]
+    if run.mode == "semi":
+        run.grasps = [{"t_s": round(t, 2), "stage": s, "why": w} for t, s, w in autonomy.routine.history]
+    counters = safety.counters
+    run.commands_rejected = counters.commands_rejected
+    run.commands_clamped = counters.commands_clamped
+
+
+class RunRecorder:
+    """Fills a :class:`RunLog` from the loop's frames and ticks; the simulated and the live demo share it.
+
+    Args:
+        cfg: The demo's configuration (mapping and speed limit).
+        run: The log to fill.
+    """
+
+    def __init__(self, cfg: Config, run: RunLog) -> None:
+        self.run = run
+        self._a = axis_matrix(cfg.control.axis_map)
+        self._scale, self._offset = cfg.control.scale, np.asarray(cfg.control.offset_m)
+        self._max_speed = cfg.safety.max_linear_speed_m_s
+        self._last_gesture: object = None
+        self._slow_since = self._catch_up_s = 0.0
+
+    def _body(self, p_wrist_marker: Any) -> np.ndarray:
+        return self._scale * self._a @ np.asarray(p_wrist_marker) + self._offset
+
+    def frame(self, t_s: float, obs: OperatorObservation, truth: FrameTruth, mode: ControlMode) -> None:
+        """A perceived frame and the operator's truth for it."""
+        run = self.run
+        run.frame_t_s.append(t_s)
+        run.wrist_true.append(np.asarray(truth.p_wrist_marker))
+        run.wrist_est.append(None if obs.p_wrist_marker is None else np.asarray(obs.p_wrist_marker))
+        run.wrist_speed_mps.append(truth.speed_mps)
+        if obs.gesture != self._last_gesture:
+            run.gestures.append((t_s, obs.gesture.value, mode.value))
+            self._last_gesture = obs.gesture
+
+    def tick(self, loop: TeleopLoop, record: TickRecord, truth: FrameTruth | None,
+             latency_ms: float | None = None) -> None:
+        """Record a control tick.
+
+        Args:
+            loop: The loop that ticked.
+            record: What the tick did.
+            truth: The operator's truth of the latest frame (None: none yet).
+            latency_ms: Frame to command, when this tick was the first after a frame.
+        """
+        run, t, decision = self.run, record.t_s, record.decision
+        if latency_ms is not None:
+            run.latency_ms.append(latency_ms)
+        if decision.sent is not None and np.isfinite(decision.min_clearance_m):  # a rejected one never moved
+            run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
+        run.commands_sent += decision.sent is not None
+        run.commands_held += decision.held
+        state = loop.safety.robot_state
+        if state is None or truth is None:
+            return
+        run.tick_t_s.append(t)
+        run.target_true_body.append(self._body(truth.p_wrist_marker))
+        est = loop.latest.p_wrist_marker if loop.latest is not None else None
+        run.target_est_body.append(None if est is None else self._body(est))
+        run.hand_body.append(state.body_T_hand.translation.copy())
+        if truth.speed_mps >= SETTLED_SPEED_M_S:
+            # Still moving: once it stops, the arm needs the time to cover its lag at its speed limit.
+            self._slow_since = t
+            self._catch_up_s = float(np.linalg.norm(run.target_true_body[-1] - run.hand_body[-1])) / self._max_speed
+        # The end-effector error is the steady-state error while the arm follows the operator: the operator has
+        # held still for a moment (and for as long as the arm needs to catch up at its speed limit) and the arm is
+        # not re-engaging (the lag behind a moving wrist and the slow catch-up after a loss are the speed limits'
+        # doing, plotted separately).
+        cmd = record.command
+        run.following.append(bool(cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
+                                  and decision.action == "follow" and not decision.clamped_workspace
+                                  and not decision.converging
+                                  and t - self._slow_since >= SETTLED_S + self._catch_up_s))
+
+
+def demo_goals(runs: list[RunLog]) -> dict[str, bool]:
+    """The demo's goals over its runs (issue 4)."""
+    summaries = [r.summary() for r in runs]
+    ee = [s["ee_error_m"]["mean"] for s in summaries]
+    lat = [s["latency_ms"]["p50"] for s in summaries]
+    return {
+        "all_objects_placed": all(s["success"] for s in summaries),
+        "ee_error_mean_below_0.03m": all(e is not None and e < 0.03 for e in ee),
+        "latency_p50_below_50ms": all(v is not None and v < 50.0 for v in lat),
+        "no_collision": all(r.min_clearance_m >= 0.0 for r in runs),
+    }
 
 
 def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticSource, operator: VirtualOperator,
               run: RunLog, video_dir: Path | None, max_time_s: float) -> None:
     dt = 1.0 / cfg.safety.rate_hz
     frame_dt = 1.0 / cfg.camera.fps
-    a = axis_matrix(cfg.control.axis_map)
-    scale, offset = cfg.control.scale, np.asarray(cfg.control.offset_m)
+    recorder = RunRecorder(cfg, run)
     video = None
     if video_dir is not None:
         video = VideoWriter(video_dir / f"demo_{run.mode}.mp4", cfg.camera.fps)
     t, next_frame = 0.0, 0.0
-    last_gesture = None
     pending_latency: float | None = None
     truth = None
-    slow_since = catch_up_s = 0.0
-    max_speed = cfg.safety.max_linear_speed_m_s
     with tqdm(total=int(max_time_s), unit="s", desc=f"demo {run.mode}", file=sys.stderr, disable=None,
               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} sim s") as bar:
         while t < max_time_s and not operator.done:
@@ -159,46 +252,14 @@ def _simulate(cfg: Config, loop: TeleopLoop, robot: SimRobot, source: SyntheticS
                 t0 = time.perf_counter()
                 obs = loop.observe(frame, t)
                 pending_latency = (time.perf_counter() - t0) * 1e3
-                run.frame_t_s.append(t)
-                run.wrist_true.append(np.asarray(truth.p_wrist_marker))
-                run.wrist_est.append(None if obs.p_wrist_marker is None else np.asarray(obs.p_wrist_marker))
-                run.wrist_speed_mps.append(truth.speed_mps)
-                if obs.gesture != last_gesture:
-                    run.gestures.append((t, obs.gesture.value, loop.controller.mode.value))
-                    last_gesture = obs.gesture
+                recorder.frame(t, obs, truth, loop.controller.mode)
                 if video is not None:
                     left = draw_overlay(frame.color, obs, frame.intrinsics, loop.pipeline.camera_T_marker)
                     right, _ = robot.render("scene")
                     video.write(np.concatenate([left, right], axis=1))
             record = loop.tick(t)
-            if pending_latency is not None:
-                run.latency_ms.append(pending_latency + record.tick_ms)
-                pending_latency = None
-            decision = record.decision
-            if decision.sent is not None and np.isfinite(decision.min_clearance_m):  # a rejected one never moved
-                run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
-            run.commands_sent += decision.sent is not None
-            run.commands_held += decision.held
-            state = loop.safety.robot_state
-            if state is not None and truth is not None:
-                run.tick_t_s.append(t)
-                run.target_true_body.append(scale * a @ np.asarray(truth.p_wrist_marker) + offset)
-                est = loop.latest.p_wrist_marker if loop.latest is not None else None
-                run.target_est_body.append(None if est is None else scale * a @ np.asarray(est) + offset)
-                run.hand_body.append(state.body_T_hand.translation.copy())
-                cmd = record.command
-                if truth.speed_mps >= SETTLED_SPEED_M_S:
-                    # Still moving: once it stops, the arm needs the time to cover its lag at its speed limit.
-                    slow_since = t
-                    catch_up_s = float(np.linalg.norm(run.target_true_body[-1] - run.hand_body[-1])) / max_speed
-                # The end-effector error is the steady-state error while the arm follows the operator: the
-                # operator has held still for a moment (and for as long as the arm needs to catch up at its speed
-                # limit) and the arm is not re-engaging (the lag behind a moving wrist and the slow catch-up after
-                # a loss are the speed limits' doing, plotted separately).
-                following = (cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
-                             and decision.action == "follow" and not decision.clamped_workspace
-                             and not decision.converging and t - slow_since >= SETTLED_S + catch_up_s)
-                run.following.append(bool(following))
+            recorder.tick(loop, record, truth, None if pending_latency is None else pending_latency + record.tick_ms)
+            pending_latency = None
             robot.advance(dt)
             t += dt
             if int(t) > bar.n:
@@ -217,14 +278,5 @@ def run_demo(cfg: Config, modes: tuple[str, ...], scenario: str, seed: int, out:
     t0 = time.perf_counter()
     runs = [run_mode(cfg, mode, scenario, seed, out if video else None) for mode in modes]
     wall_s = time.perf_counter() - t0
-    summaries = [r.summary() for r in runs]
-    ee = [s["ee_error_m"]["mean"] for s in summaries]
-    lat = [s["latency_ms"]["p50"] for s in summaries]
-    goals = {
-        "all_objects_placed": all(s["success"] for s in summaries),
-        "ee_error_mean_below_0.03m": all(e is not None and e < 0.03 for e in ee),
-        "latency_p50_below_50ms": all(v is not None and v < 50.0 for v in lat),
-        "no_collision": all(r.min_clearance_m >= 0.0 for r in runs),
-    }
     return write_report(out, runs, {"scenario": scenario, "seed": seed, "wall_time_s": round(wall_s, 1),
-                                    "goals": goals})
+                                    "goals": demo_goals(runs)})

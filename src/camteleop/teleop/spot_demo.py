@@ -22,24 +22,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from camteleop.cameras.base import FrameSource
 from camteleop.cameras.synthetic import FrameTruth, SyntheticSource
 from camteleop.config import Config
-from camteleop.control.mapping import axis_matrix
 from camteleop.control.shared import SharedController
-from camteleop.errors import CameraError, ConfigError
+from camteleop.errors import CameraError
 from camteleop.perception.pipeline import PerceptionPipeline
 from camteleop.perception.session import calibration_for
 from camteleop.robots.scenes import get_scene
 from camteleop.safety.filter import SafetyLayer
 from camteleop.telemetry.report import RunLog
-from camteleop.teleop.demo import MODES, SCENARIOS, SETTLED_S, SETTLED_SPEED_M_S, demo_config, placed_objects
+from camteleop.teleop.demo import RunRecorder, demo_config, demo_goals, finish_run, placed_objects, scenario_objects
 from camteleop.teleop.live import LiveStats, run_live
 from camteleop.teleop.loop import TeleopLoop, TickRecord
 from camteleop.teleop.tasks import manual_task, semi_task
-from camteleop.types import CommandSource, OperatorObservation
+from camteleop.types import OperatorObservation
 from camteleop.virtual.operator import OperatorView, VirtualOperator
 from camteleop.virtual.trackers import ScriptedBodyTracker, ScriptedHandTracker
 
@@ -49,21 +46,18 @@ log = logging.getLogger(__name__)
 PLACED_SOURCE = "the robot's world object service (sim-spot lists its simulation's objects there)"
 
 
-class _Recorder:
-    """Fills a :class:`RunLog` from the live loop's ticks (the same fields the simulated demo records)."""
+class _Recorder(RunRecorder):
+    """The shared recorder fed from the live loop's ticks: a tick after a new perceived frame records it too."""
 
     def __init__(self, cfg: Config, source: SyntheticSource, run: RunLog) -> None:
-        self.source, self.run = source, run
-        self.a = axis_matrix(cfg.control.axis_map)
-        self.scale, self.offset = cfg.control.scale, np.asarray(cfg.control.offset_m)
+        super().__init__(cfg, run)
+        self.source = source
         self._obs: OperatorObservation | None = None
         self._truth: FrameTruth | None = None
-        self._last_gesture: object = None
-        self._slow_since = 0.0
 
     def on_tick(self, loop: TeleopLoop, record: TickRecord) -> None:
-        run, t = self.run, record.t_s
         obs = loop.latest
+        latency_ms = None
         if obs is not None and obs is not self._obs:  # a new frame was perceived since the last tick
             self._obs = obs
             try:
@@ -71,34 +65,10 @@ class _Recorder:
             except CameraError:  # read long ago (the tick fell far behind): no truth to compare with
                 self._truth = None
             if self._truth is not None:
-                run.frame_t_s.append(t)
-                run.wrist_true.append(np.asarray(self._truth.p_wrist_marker))
-                run.wrist_est.append(None if obs.p_wrist_marker is None else np.asarray(obs.p_wrist_marker))
-                run.wrist_speed_mps.append(self._truth.speed_mps)
+                self.frame(record.t_s, obs, self._truth, loop.controller.mode)
             # Perception's own time plus the tick that used it, as the simulated demo counts it.
-            run.latency_ms.append(float(sum(obs.stage_ms.values())) + record.tick_ms)
-            if obs.gesture != self._last_gesture:
-                run.gestures.append((t, obs.gesture.value, loop.controller.mode.value))
-                self._last_gesture = obs.gesture
-        decision = record.decision
-        if decision.sent is not None and np.isfinite(decision.min_clearance_m):
-            run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
-        run.commands_sent += decision.sent is not None
-        run.commands_held += decision.held
-        state, truth = loop.safety.robot_state, self._truth
-        if state is None or truth is None:
-            return
-        run.tick_t_s.append(t)
-        run.target_true_body.append(self.scale * self.a @ np.asarray(truth.p_wrist_marker) + self.offset)
-        est = loop.latest.p_wrist_marker if loop.latest is not None else None
-        run.target_est_body.append(None if est is None else self.scale * self.a @ np.asarray(est) + self.offset)
-        run.hand_body.append(state.body_T_hand.translation.copy())
-        if truth.speed_mps >= SETTLED_SPEED_M_S:
-            self._slow_since = t
-        cmd = record.command
-        run.following.append(bool(cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
-                                  and decision.action == "follow" and not decision.clamped_workspace
-                                  and not decision.converging and t - self._slow_since >= SETTLED_S))
+            latency_ms = float(sum(obs.stage_ms.values())) + record.tick_ms
+        self.tick(loop, record, self._truth, latency_ms)
 
 
 def run_spot_mode(cfg: Config, mode: str, scenario: str, seed: int,
@@ -115,11 +85,7 @@ def run_spot_mode(cfg: Config, mode: str, scenario: str, seed: int,
     from camteleop.autonomy.spot_autonomy import SpotAutonomy
     from camteleop.robots.spot import SpotRobot
 
-    if mode not in MODES:
-        raise ConfigError(f"--mode: {mode!r} is not allowed; choose one of {', '.join(MODES)} or both")
-    if scenario not in SCENARIOS:
-        raise ConfigError(f"--scenario: {scenario!r} is not allowed; choose one of {', '.join(SCENARIOS)}")
-    scene_name, objects = SCENARIOS[scenario]
+    scene_name, objects = scenario_objects(mode, scenario)
     cfg = demo_config(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, scene=scene_name)))
     cfg = dataclasses.replace(cfg, detection=dataclasses.replace(cfg.detection, seed=seed),
                               camera=dataclasses.replace(cfg.camera, realtime=True))
@@ -161,12 +127,7 @@ def run_spot_mode(cfg: Config, mode: str, scenario: str, seed: int,
         run.duration_s = time.monotonic() - t0
         run.operator_done = operator.done
         run.objects_placed = placed_objects(scene, robot.world_object_poses(), objects)
-    run.events = [(e.t_s, e.name, str(e.mode)) for e in controller.events]
-    if mode == "semi":
-        run.grasps = [{"t_s": round(t, 2), "stage": s, "why": w} for t, s, w in autonomy.routine.history]
-    counters = safety.counters
-    run.commands_rejected = counters.commands_rejected
-    run.commands_clamped = counters.commands_clamped
+    finish_run(run, controller, safety, autonomy)
     log.info("%s on Spot: %d/%d objects placed", mode, len(run.objects_placed), len(objects))
     return run, stats
 
@@ -179,19 +140,10 @@ def run_spot_demo(cfg: Config, modes: tuple[str, ...], scenario: str, seed: int,
     results = [run_spot_mode(cfg, mode, scenario, seed) for mode in modes]
     runs = [run for run, _ in results]
     wall_s = time.perf_counter() - t0
-    summaries = [r.summary() for r in runs]
-    ee = [s["ee_error_m"]["mean"] for s in summaries]
-    lat = [s["latency_ms"]["p50"] for s in summaries]
-    goals = {
-        "all_objects_placed": all(s["success"] for s in summaries),
-        "ee_error_mean_below_0.03m": all(e is not None and e < 0.03 for e in ee),
-        "latency_p50_below_50ms": all(v is not None and v < 50.0 for v in lat),
-        "no_collision": all(r.min_clearance_m >= 0.0 for r in runs),
-    }
     live = {run.mode: stats.to_dict() for run, stats in results}
     return write_report(out, runs, {"scenario": scenario, "seed": seed, "robot": "spot",
                                     "spot": f"{cfg.spot.hostname}:{cfg.spot.port}", "wall_time_s": round(wall_s, 1),
-                                    "placed_source": PLACED_SOURCE, "live": live, "goals": goals})
+                                    "placed_source": PLACED_SOURCE, "live": live, "goals": demo_goals(runs)})
 
 
 __all__ = ["PLACED_SOURCE", "run_spot_demo", "run_spot_mode"]
