@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from camteleop.errors import InvalidInputError
-from camteleop.geometry import Pose, trusted_pose
+from camteleop.geometry import Pose
 from camteleop.mjrender import import_mujoco
 from camteleop.robots.base import ARM_JOINT_NAMES, JAW_OPEN_RAD, NUM_ARM_JOINTS, SPOT_JAW_JOINT
 from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec, build_xml, get_scene
@@ -502,5 +502,4 @@ __all__ = [
     "CollisionModel",
     "CollisionReport",
     "arm_vector",
-    "trusted_pose",
 ]

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from camteleop.config import SafetyConfig
 from camteleop.errors import InvalidInputError
-from camteleop.geometry import Pose
+from camteleop.geometry import Pose, trusted_pose
 from camteleop.mjrender import import_mujoco
 from camteleop.robots.base import (
     ARM_LOWER_RAD,
@@ -53,7 +53,7 @@ from camteleop.robots.base import (
 )
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.sim import READY_Q_RAD
-from camteleop.safety.collision import CollisionChecker, CollisionReport, trusted_pose
+from camteleop.safety.collision import CollisionChecker, CollisionReport
 from camteleop.safety.ik import RT, CollisionAwareIK
 from camteleop.safety.planner import JointPlanner, JointTrajectory
 from camteleop.safety.workspace import Workspace

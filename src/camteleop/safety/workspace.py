@@ -20,10 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from camteleop.config import SafetyConfig
-from camteleop.geometry import Pose
+from camteleop.geometry import Pose, trusted_pose
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
-from camteleop.safety.collision import trusted_pose
 
 #: Half extents of the body's collision box (``body_box`` in the model; DESIGN.md section 5), metres.
 BODY_BOX_HALF_M = (0.425, 0.12, 0.09)

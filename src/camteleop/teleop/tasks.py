@@ -45,11 +45,13 @@ def _object_top_body(scene: SceneSpec, name: str) -> np.ndarray:
     return np.array([obj.pos_m[0], obj.pos_m[1], obj.pos_m[2] + top - BODY_HEIGHT_M])
 
 
-def _box_floor_body(scene: SceneSpec) -> np.ndarray:
-    """The centre of the storage box's floor surface, body frame."""
+def _box_body(scene: SceneSpec) -> tuple[np.ndarray, float]:
+    """The centre of the storage box's floor surface and the height of its walls' top, body frame."""
     box = next(o for o in scene.obstacles if o.kind == "storage_box")
     floor = next(s for s in box.shapes if s.part == "floor")
-    return np.array([box.pos_m[0], box.pos_m[1], box.pos_m[2] + floor.pos_m[2] + floor.size[2] - BODY_HEIGHT_M])
+    rim_z = box.pos_m[2] + max(s.pos_m[2] + s.size[2] for s in box.shapes) - BODY_HEIGHT_M
+    floor_z = box.pos_m[2] + floor.pos_m[2] + floor.size[2] - BODY_HEIGHT_M
+    return np.array([box.pos_m[0], box.pos_m[1], floor_z]), rim_z
 
 
 def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
@@ -58,9 +60,8 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
 
     The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
     """
-    box = _box_floor_body(scene) + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
-    obstacle = next(o for o in scene.obstacles if o.kind == "storage_box")
-    rim_z = obstacle.pos_m[2] + max(s.pos_m[2] + s.size[2] for s in obstacle.shapes) - BODY_HEIGHT_M
+    floor, rim_z = _box_body(scene)
+    box = floor + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
     hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
     up = np.array([p_grasp[0], p_grasp[1], CARRY_HEIGHT_M])
     via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
