@@ -39,8 +39,11 @@ def credentials(monkeypatch):
 
 
 def demo_args(server: SimSpotServer, mode: str, out) -> list[str]:
+    # A loaded 2-core CPU can leave the state poll 0.6 s behind (CI saw it): a state timeout that tolerates
+    # that, so "robot unavailable" below means the link failed, not that the machine was slow.
     return ["demo", "--robot", "spot", "--hostname", "127.0.0.1", "--port", str(server.port), "--ca-cert",
-            str(server.ca_cert), "--scenario", "short", "--mode", mode, "--out", str(out), "--set", "camera.fps=15"]
+            str(server.ca_cert), "--scenario", "short", "--mode", mode, "--out", str(out), "--set", "camera.fps=15",
+            "--set", "spot.state_timeout_s=5"]
 
 
 @pytest.mark.parametrize("mode", ["manual", "semi"])
