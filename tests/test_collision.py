@@ -135,6 +135,55 @@ def test_excluded_object_may_be_touched_and_moved_objects_count(clean: Collision
         clean.set_excluded_objects(["no_such_thing"])
 
 
+def _cup_under_the_hand(checker: CollisionChecker, q: np.ndarray, gap_m: float) -> None:
+    """Put the cup under the hand so that the arm's clearance at ``q`` is ``gap_m`` (bisection on the distance)."""
+    checker.collision.set_configuration(q, 0.0)
+    hand = checker.hand_pose().translation
+    lo, hi = 0.0, 0.4  # how far below the hand the cup's base is
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        checker.set_object_pose("cup", Pose(translation=hand - (0.0, 0.0, mid)))
+        lo, hi = (mid, hi) if checker.distance(q, 0.0) < gap_m else (lo, mid)
+    checker.set_object_pose("cup", Pose(translation=hand - (0.0, 0.0, hi)))
+
+
+def _nudges(checker: CollisionChecker, q: np.ndarray, step_rad: float) -> list[tuple[float, np.ndarray]]:
+    """Every one-joint nudge of ``q`` by ``step_rad`` with its clearance, the furthest from the cup first."""
+    out = []
+    for j in range(6):
+        for sign in (1.0, -1.0):
+            q2 = q.copy()
+            q2[j] += sign * step_rad
+            out.append((checker.distance(q2, 0.0), q2))
+    return sorted(out, key=lambda item: -item[0])
+
+
+def test_check_move_lets_an_arm_already_too_close_back_away_only(clean: CollisionChecker) -> None:
+    """Something came within the margin of a still arm: moves that do not get closer pass, others do not."""
+    q = np.array(READY_Q_RAD)
+    _cup_under_the_hand(clean, q, 0.004)
+    start = clean.check(q, 0.0)
+    assert not start.ok and start.min_distance_m == pytest.approx(0.004, abs=1e-4)
+    nudges = _nudges(clean, q, 0.002)
+    (d_away, q_away), (d_closer, q_closer) = nudges[0], nudges[-1]
+    assert start.min_distance_m < d_away < clean.margin_m and d_closer < start.min_distance_m
+    away = clean.check_move(q, 0.0, clean.check(q_away, 0.0), q_away, 0.0)
+    assert away.ok and away.backing_away and "obj_cup" in away.reason and away.min_distance_m == pytest.approx(d_away)
+    closer = clean.check(q_closer, 0.0)
+    assert clean.check_move(q, 0.0, closer, q_closer, 0.0) is closer and not closer.ok
+    # The arm was clear: a move into the margin stays refused.
+    _cup_under_the_hand(clean, q, 0.0105)
+    assert clean.check(q, 0.0).ok
+    d_in, q_in = _nudges(clean, q, 0.01)[-1]
+    assert d_in < clean.margin_m
+    into = clean.check(q_in, 0.0)
+    assert not clean.check_move(q, 0.0, into, q_in, 0.0).ok
+    # Non-finite joints and joint limits are never re-judged.
+    for bad in (np.full(6, np.nan), np.asarray(ARM_UPPER_RAD) + 0.1):
+        report = clean.check(bad, 0.0)
+        assert not clean.check_move(q, 0.0, report, bad, 0.0).ok
+
+
 def test_is_valid_agrees_with_check(clean: CollisionChecker) -> None:
     qs = _random_q(np.random.default_rng(2), 400)
     fast = [clean.is_valid(q, 0.5) for q in qs]

@@ -340,6 +340,57 @@ def test_gripper_never_changes_on_rejected_or_missing_commands(layer: SafetyLaye
     assert not d.rejected and robot.state().gripper_open_fraction > 0.9
 
 
+def test_a_gripper_change_without_room_waits_while_the_arm_moves_away(layer: SafetyLayer, robot: SimRobot) -> None:
+    """Opening upside down over the table would swing the jaw into it: the arm still follows (up), the gripper
+    stays closed until the jaw has room, then opens."""
+    robot.reset(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)
+    layer.resync()
+    hand = robot.state().body_T_hand
+    up = hand.translation + np.array([0.0, 0.0, 0.15])
+    run = Run(layer, robot, PhysicsClearance(robot))
+    run.ticks(300, lambda t: cmd(t, up, hand.rotation, gripper=1.0, mode="full"))
+    assert not any(d.rejected_collision for d in run.decisions)
+    moving = [d for d in run.decisions if d.action == "follow"]  # after the re-engagement's steady ticks
+    refused = [d.gripper_refused for d in moving]
+    assert refused[0]
+    first_open = refused.index(False)
+    assert not any(refused[first_open:]), "once there is room the change goes through"
+    assert all(d.sent is not None and d.sent.gripper_open_fraction == 0.0 for d in moving[:first_open])
+    hands = [d.sent.body_T_hand_target.translation[2] for d in moving[:first_open] if d.sent is not None]
+    assert hands[-1] > hands[0] + 0.01, "the arm moved while the gripper waited"
+    assert robot.state().body_T_hand.translation[2] > hand.translation[2] + 0.1
+    assert robot.state().gripper_open_fraction > 0.9
+    assert layer.counters.gripper_refused == first_open
+    assert layer.counters.commands_rejected == first_open
+    run.assert_safe()
+
+
+def test_an_object_pushed_against_the_still_arm_does_not_freeze_it(layer: SafetyLayer, robot: SimRobot) -> None:
+    """The cup is reported 4 mm under the gripper (inside the margins): the arm may leave, never get closer."""
+    checker = layer.checker
+    q0 = robot.state().q_arm_rad
+    hand = robot.state().body_T_hand
+    checker.collision.set_configuration(q0, 0.0)
+    low, high = 0.0, 0.4  # how far below the hand the cup's base is
+    for _ in range(40):
+        mid = 0.5 * (low + high)
+        layer.set_object_pose("cup", Pose(translation=hand.translation - (0.0, 0.0, mid)))
+        low, high = (mid, high) if checker.distance(q0, 0.0) < 0.004 else (low, mid)
+    layer.set_object_pose("cup", Pose(translation=hand.translation - (0.0, 0.0, high)))
+    start = checker.distance(q0, 0.0)
+    assert start < CFG.check_margin_m
+    run = Run(layer, robot)
+    run.ticks(20, lambda t: cmd(t, hand.translation - np.array([0.0, 0.0, 0.1])))  # towards the cup
+    run.ticks(100, lambda t: cmd(t, hand.translation + np.array([0.0, 0.0, 0.1])))  # away from it
+    clearances = [checker.distance(d.sent.q_arm_rad, d.sent.gripper_open_fraction) for d in run.decisions
+                  if d.sent is not None]
+    assert min(clearances) >= start - 1e-6
+    assert np.all(np.diff(clearances) >= -1e-6) or clearances[-1] >= CFG.check_margin_m
+    assert any(d.backing_away for d in run.decisions) and not any(d.rejected_collision for d in run.decisions)
+    assert clearances[-1] >= CFG.collision_margin_m, "the arm got out of the margin"
+    assert robot.state().body_T_hand.translation[2] > hand.translation[2] + 0.05
+
+
 def test_reengagement_after_a_loss_is_slow_or_planned(layer: SafetyLayer, robot: SimRobot) -> None:
     start = robot.state().body_T_hand.translation
     run = Run(layer, robot, PhysicsClearance(robot))
@@ -412,7 +463,7 @@ def test_counters_add_up_and_serialise(layer: SafetyLayer, robot: SimRobot) -> N
     assert c.followed + c.held + sum(d.action == "plan" for d in run.decisions) == 50
     assert c.commands_sent == sum(d.sent is not None for d in run.decisions)
     data = c.to_dict()
-    assert data["commands_rejected"] == c.rejected_collision + c.rejected_nan
+    assert data["commands_rejected"] == c.rejected_collision + c.rejected_nan + c.gripper_refused
     assert data["held_no_command"] == 10 and data["clamped_workspace"] > 0
     assert 0.0 < data["min_clearance_m"] < 1.0
 

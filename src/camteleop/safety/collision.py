@@ -46,6 +46,8 @@ log = logging.getLogger(__name__)
 _ARM_SHAPE = (NUM_ARM_JOINTS,)
 #: Smallest MuJoCo margin of the checker's lean model (it needs a positive one); closer contacts are judged exactly.
 _MIN_CONTACT_M = 1e-4
+#: A pair already inside its margin may get this much closer in a move that backs away (numerical noise), metres.
+BACK_AWAY_TOL_M = 1e-6
 
 _MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
 _MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
@@ -262,13 +264,16 @@ class CollisionReport:
         min_distance_m: Smallest signed distance found (negative: penetration), capped at the checker's
             report distance; NaN for a non-finite configuration.
         closest: Geom names of the pair closest to its margin, or None when nothing is within the report distance.
-        reason: Why it failed ("" when ok).
+        reason: Why it failed ("" when ok; for ``backing_away``: which pairs are inside their margins).
+        backing_away: Accepted although pairs are inside their margins: the configuration moved from was
+            already there, and none of them gets closer (see :meth:`CollisionChecker.check_move`).
     """
 
     ok: bool
     min_distance_m: float
     closest: tuple[str, str] | None = None
     reason: str = ""
+    backing_away: bool = False
 
 
 class CollisionChecker:
@@ -453,6 +458,61 @@ class CollisionChecker:
             return CollisionReport(False, dist, pair, f"{pair[0]} {what} {pair[1]} ({gap * 1000:.1f} mm, "
                                                       f"margin {margin * 1000:.0f} mm)")
         return CollisionReport(True, dist, pair)
+
+    def pair_slack(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> dict[tuple[int, int], float]:
+        """Per geom pair within the report distance: its distance minus its margin (negative: too close), metres.
+
+        Computed on the checker's own model; pairs are (smaller, larger) geom ids, the smallest slack of a pair's
+        contacts.
+        """
+        col = self.collision
+        col.set_configuration(arm_vector(q_arm_rad), jaw_open_fraction)
+        d = col.data
+        self._mj_collision(self._model, d)
+        n = d.ncon
+        if n == 0:
+            return {}
+        out: dict[tuple[int, int], float] = {}
+        for (g1, g2), slack in zip(d.contact.geom[:n].tolist(), self._slack(d.contact, n).tolist(), strict=True):
+            key = (g1, g2) if g1 < g2 else (g2, g1)
+            if slack < out.get(key, math.inf):
+                out[key] = slack
+        return out
+
+    def check_move(self, q_from_rad: ArrayLike, jaw_from: float, report: CollisionReport, q_to_rad: ArrayLike,
+                   jaw_to: float) -> CollisionReport:
+        """Re-judge a failed ``report`` on ``q_to``: a way out for an arm that is already too close.
+
+        Something can come inside the margin without the arm moving there (an object pushed or dropped against
+        the gripper, an arm moved by hand). Refusing every move would freeze the arm in that state, so a move is
+        accepted when ``q_from`` (the configuration last sent) was already inside a margin, no pair that is
+        inside its margin at ``q_to`` gets closer than it was at ``q_from`` (within 1 um), and no other pair
+        comes inside its margin. Non-finite joints and joint limits stay refusals.
+
+        Args:
+            q_from_rad: The configuration moved from.
+            jaw_from: Its jaw opening.
+            report: :meth:`check`'s verdict on ``q_to``.
+            q_to_rad: The configuration moved to.
+            jaw_to: Its jaw opening.
+
+        Returns:
+            ``report`` unchanged, or an accepted report with ``backing_away`` set.
+        """
+        if report.ok or report.closest is None or not math.isfinite(report.min_distance_m):
+            return report
+        before = self.pair_slack(q_from_rad, jaw_from)
+        if not before or min(before.values()) >= 0.0:
+            return report
+        after = self.pair_slack(q_to_rad, jaw_to)
+        inside = {pair: slack for pair, slack in after.items() if slack < 0.0}
+        for pair, slack in inside.items():
+            if slack < before.get(pair, math.inf) - BACK_AWAY_TOL_M:
+                return report
+        names = ", ".join("{}-{} {:.1f} mm".format(*self.collision.pair_name(*pair), -slack * 1000)
+                          for pair, slack in inside.items())
+        return CollisionReport(True, report.min_distance_m, report.closest,
+                               f"backing away: inside the margin by {names}", backing_away=True)
 
     def check_segment(self, q_from: ArrayLike, q_to: ArrayLike, jaw_open_fraction: float,
                       max_step_rad: float = 0.01) -> CollisionReport:

@@ -14,6 +14,9 @@
 5. speed limits: the IK reference moves at most ``max_linear_speed_m_s`` / ``max_angular_speed_rad_s`` per tick;
 6. collision-aware IK step (joint position, speed and acceleration limits, collision avoidance);
 7. collision check of the joints about to be sent (and the jaw it will have); NaN or colliding -> rejected;
+   a gripper change whose swing has no room is refused on its own (the arm moves with the jaw as it was, the
+   change waits for room); an arm that something else brought inside a margin (an object dropped against the
+   jaws) may move where no pair gets closer (``backing_away``), so it is not frozen there;
 8. send.
 
 A hold re-sends the last verified command: the arm settles there and the gripper keeps its target, so a
@@ -100,6 +103,10 @@ class SafetyDecision:
         converging: Re-engaging: the arm is still closing in on the target at the limited re-engagement speed
             (after a tracking loss or a planned move), not yet following it.
         ik_failed: The IK found no step that satisfies the constraints.
+        gripper_refused: The gripper change would collide (the jaw's swing has no room there): the arm moved
+            with the gripper as it was; the change is tried again on the next command.
+        backing_away: The configuration sent is inside a margin, but the one before was too and no pair got
+            closer (something came close to a still arm: it may move out).
         robot_unavailable: The robot did not answer (state or command).
     """
 
@@ -121,6 +128,8 @@ class SafetyDecision:
     planning_failed: bool = False
     converging: bool = False
     ik_failed: bool = False
+    gripper_refused: bool = False
+    backing_away: bool = False
     robot_unavailable: bool = False
 
     @property
@@ -135,7 +144,8 @@ class SafetyDecision:
 
 
 _COUNTED = ("clamped_workspace", "clamped_speed", "clamped_joint_limits", "rejected_collision", "rejected_nan",
-            "held_stale", "held_no_command", "held_reengaging", "planning_failed", "ik_failed", "robot_unavailable")
+            "held_stale", "held_no_command", "held_reengaging", "planning_failed", "ik_failed", "gripper_refused",
+            "backing_away", "robot_unavailable")
 
 
 @dataclass(frozen=True)
@@ -167,13 +177,15 @@ class SafetyCounters:
     held_reengaging: int = 0
     planning_failed: int = 0
     ik_failed: int = 0
+    gripper_refused: int = 0
+    backing_away: int = 0
     robot_unavailable: int = 0
     min_clearance_m: float = math.inf
 
     @property
     def commands_rejected(self) -> int:
-        """Commands refused (collision or non-finite)."""
-        return self.rejected_collision + self.rejected_nan
+        """Commands refused, wholly (collision or non-finite) or their gripper change."""
+        return self.rejected_collision + self.rejected_nan + self.gripper_refused
 
     @property
     def commands_clamped(self) -> int:
@@ -521,15 +533,29 @@ class SafetyLayer:
     # ---- tick parts -------------------------------------------------------------------------------------
 
     def _jaw_ok(self, q: NDArray[np.float64], gripper_from: float, gripper_to: float) -> CollisionReport:
-        """Check ``q`` with the jaw at its target and, if it moves, along the way (every 0.25 of the range)."""
+        """Check ``q`` with the jaw at its target and, if it moves, along the way (every 0.25 of the range).
+
+        A configuration inside a margin passes when it backs away from the last one sent
+        (:meth:`~camteleop.safety.collision.CollisionChecker.check_move`).
+        """
+        q_from = self._s.q_cmd
+        assert q_from is not None
         report = self.checker.check(q, gripper_to, evaluate=self._evaluate)
+        if not report.ok:
+            report = self.checker.check_move(q_from, gripper_from, report, q, gripper_to)
         if not report.ok or abs(gripper_to - gripper_from) < 1e-6:
             return report
         steps = max(1, math.ceil(abs(gripper_to - gripper_from) / 0.25))
         for k in range(steps):
-            mid = self.checker.check(q, gripper_from + (gripper_to - gripper_from) * k / steps)
+            jaw = gripper_from + (gripper_to - gripper_from) * k / steps
+            mid = self.checker.check(q, jaw)
             if not mid.ok:
-                return mid
+                mid = self.checker.check_move(q_from, gripper_from, mid, q, jaw)
+                if not mid.ok:
+                    return mid
+        if report.backing_away:
+            self._log("backing", logging.WARNING, "safety: the arm is already too close (%s); accepting moves that "
+                      "do not get closer", report.reason)
         return report
 
     def _checked_hand_rt(self) -> RT:
@@ -552,7 +578,17 @@ class SafetyLayer:
                               min_clearance_m=report.min_distance_m)
         s.gripper = want
         return self._hold(now_s, cmd.reason or "the command holds; gripper changed",
-                          min_clearance_m=report.min_distance_m)
+                          min_clearance_m=report.min_distance_m, backing_away=report.backing_away)
+
+    def _refuse_gripper(self, report: CollisionReport, flags: dict[str, Any]) -> float:
+        """Keep the jaw as it is: its swing has no room (``report``); returns the opening kept.
+
+        The arm still moves (so the operator can make room); the change is tried again with the next command.
+        """
+        self._log("gripper", logging.WARNING, "safety: gripper change refused (%s); the arm moves with the gripper "
+                  "as it was", report.reason)
+        flags["gripper_refused"] = True
+        return self._s.gripper
 
     def _rate_limit(self, goal: Pose, mode: str, speed_m_s: float) -> tuple[RT, bool]:
         """Move the reference from the commanded hand pose towards the goal by at most one tick of speed."""
@@ -589,6 +625,10 @@ class SafetyLayer:
         ref, limited = self._rate_limit(goal, mode, speed)
         flags["clamped_speed"] = limited
         gripper = s.gripper if cmd.gripper_open_fraction is None else cmd.gripper_open_fraction
+        if gripper != s.gripper:
+            swing = self._jaw_ok(s.q_cmd, s.gripper, gripper)
+            if not swing.ok:
+                gripper = self._refuse_gripper(swing, flags)
         measured = self._state
         step = self.ik.step(s.q_cmd, gripper, ref, mode, s.dq_prev,
                             q_measured_rad=None if measured is None else measured.q_arm_rad,
@@ -607,6 +647,10 @@ class SafetyLayer:
             flags["clamped_joint_limits"] = True
             q_new = clipped
         report = self._jaw_ok(q_new, s.gripper, gripper)
+        if not report.ok and gripper != s.gripper:
+            kept = self._jaw_ok(q_new, s.gripper, s.gripper)
+            if kept.ok:
+                gripper, report = self._refuse_gripper(report, flags), kept
         if not report.ok:
             self._log("collision", logging.WARNING, "safety: command rejected: %s", report.reason)
             return self._hold(now_s, f"rejected: {report.reason}", rejected_collision=True, target=goal,
@@ -623,6 +667,7 @@ class SafetyLayer:
                                   min_clearance_m=report.min_distance_m, **flags)
             hand = self._checked_hand_rt()
             flags["clamped_speed"] = True
+        flags["backing_away"] = report.backing_away
         clamped = tuple(name for name, key in (("workspace", "clamped_workspace"), ("speed", "clamped_speed"),
                                                ("joint_limits", "clamped_joint_limits")) if flags.get(key))
         hand_pose = trusted_pose(*hand)  # MuJoCo's forward kinematics of the checked joints
@@ -751,7 +796,8 @@ class SafetyLayer:
             s.plan = None
             s.slow_since_s = now_s if plan.reengage else None  # catch up with a moving operator gently
         return self._finish(SafetyDecision(now_s, "plan", sent, "planned move" + (" (done)" if done else ""), goal,
-                                           report.min_distance_m, planning=True, **flags))
+                                           report.min_distance_m, planning=True, backing_away=report.backing_away,
+                                           **flags))
 
 
 __all__ = ["SafetyCounters", "SafetyDecision", "SafetyLayer"]

@@ -22,12 +22,14 @@ from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
-RELEASE_GAP_M = 0.03  # the held object's bottom above the box floor when the operator opens the hand ...
-RIM_CLEARANCE_M = 0.05  # ... but the hand stays this far above the box's walls, so the opening jaw misses them
-#: Where in the box the hand lets go of each object, (x, y) from the box's centre in metres: an object
-#: released on top of one already there tips over and is thrown out, and towards the robot's side of the box
-#: the opening jaw (it swings away from the shoulder) has room before the far wall.
-BOX_SLOTS_M = ((0.10, 0.05), (-0.04, 0.07))
+#: The held object's bottom above the box floor when the operator opens the hand: released higher, a tall
+#: bottle tips over as the jaw opens and hangs on it by its neck.
+RELEASE_GAP_M = 0.03
+#: Where in the box the hand lets go of each object, (x, y) from the box's centre in metres: apart (an object
+#: released on top of another tips over and is thrown out), and where the opening jaw has room inside the
+#: walls: it swings away from the shoulder, towards the box's far (right) wall, and its pads pass within 1 cm
+#: of the front wall from 8 cm off centre (the swing clears the walls by at least 3 cm at these places).
+BOX_SLOTS_M = ((0.05, 0.05), (-0.07, 0.06))
 #: Room a person leaves between the fixed jaw and the object when aiming by hand (the routine leaves
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
 #: neck stops on it.
@@ -45,13 +47,12 @@ def _object_top_body(scene: SceneSpec, name: str) -> np.ndarray:
     return np.array([obj.pos_m[0], obj.pos_m[1], obj.pos_m[2] + top - BODY_HEIGHT_M])
 
 
-def _box_body(scene: SceneSpec) -> tuple[np.ndarray, float]:
-    """The centre of the storage box's floor surface and the height of its walls' top, body frame."""
+def _box_floor_body(scene: SceneSpec) -> np.ndarray:
+    """The centre of the storage box's floor surface, body frame."""
     box = next(o for o in scene.obstacles if o.kind == "storage_box")
     floor = next(s for s in box.shapes if s.part == "floor")
-    rim_z = box.pos_m[2] + max(s.pos_m[2] + s.size[2] for s in box.shapes) - BODY_HEIGHT_M
     floor_z = box.pos_m[2] + floor.pos_m[2] + floor.size[2] - BODY_HEIGHT_M
-    return np.array([box.pos_m[0], box.pos_m[1], floor_z]), rim_z
+    return np.array([box.pos_m[0], box.pos_m[1], floor_z])
 
 
 def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
@@ -60,13 +61,13 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
 
     The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
     """
-    floor, rim_z = _box_body(scene)
+    floor = _box_floor_body(scene)
     box = floor + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
     hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
     up = np.array([p_grasp[0], p_grasp[1], CARRY_HEIGHT_M])
     via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
-    release = np.array([box[0], box[1], max(box[2] + hand_above_bottom + RELEASE_GAP_M, rim_z + RIM_CLEARANCE_M)])
+    release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
     return [
         MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
