@@ -267,6 +267,17 @@ class SpotAutonomy(Autonomy):
 
     # ---- the grasp ---------------------------------------------------------------------------------------
 
+    def hand_back(self, safety: SafetyLayer, now_s: float) -> float | None:
+        """Spot's grasp has ended: the safety layer re-reads the joints Spot moved; a held object stays squeezed.
+
+        Spot moved the arm itself, so the safety layer's last command is wherever it last re-seeded (up to
+        its re-seed threshold away from the arm): holding there would move the arm back. After a successful
+        grasp Spot left the jaws closed on the object; the gripper target stays closed (0.0). The measured
+        opening (the jaws stopped on the object) as the target would relax the grip and drop the object.
+        """
+        safety.resync()
+        return 0.0 if self.routine.status is GraspStatus.SUCCEEDED else None
+
     def start(self, estimate: ObjectEstimate, now_s: float) -> None:
         """Check the grasp we would plan against our collision model, then let Spot grasp at the object's pixel."""
         self.target = estimate

@@ -32,7 +32,7 @@ from camteleop.perception.pipeline import PerceptionPipeline
 from camteleop.robots.base import RobotState
 from camteleop.robots.sim import SimRobot
 from camteleop.safety.filter import SafetyDecision, SafetyLayer
-from camteleop.types import ArmCommand, ControlMode, OperatorObservation, RGBDFrame
+from camteleop.types import ArmCommand, CommandSource, ControlMode, OperatorObservation, RGBDFrame
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +95,14 @@ class Autonomy:
                     body_T_hand: Pose | None = None) -> None:
         """Tell the safety layer where the objects are, and which ones the gripper may touch."""
         raise NotImplementedError
+
+    def hand_back(self, safety: SafetyLayer, now_s: float) -> float | None:
+        """The routine has just ended: prepare the safety layer for the operator; returns a gripper opening to keep.
+
+        A routine that moved the arm through the safety layer (:class:`SimAutonomy`) leaves nothing to do (None:
+        the gripper keeps the target the routine sent). One that moved the robot by itself overrides this.
+        """
+        return None
 
     def object_under_hand(self, body_T_hand: Pose) -> ObjectEstimate | None:
         """The best-ranked object within ``grasp.over_object_radius_m`` (horizontally) below the hand."""
@@ -223,6 +231,7 @@ class TeleopLoop:
         self._new_observation = False
         self._command: ArmCommand | None = None
         self._grasping: str | None = None
+        self._routine_ran = False
         self._sync_countdown = 0
 
     def observe(self, frame: RGBDFrame | None, now_s: float) -> OperatorObservation:
@@ -272,6 +281,15 @@ class TeleopLoop:
         self._sync_countdown -= 1
         command = self._command
         if autonomy is not None and autonomy.routine.running and state is not None:
+            self._routine_ran = True
             command = autonomy.routine.step(state, now_s) or ArmCommand.hold(now_s, ControlMode.AUTO, "grasp ended")
+        elif self._routine_ran and autonomy is not None:
+            self._routine_ran = False
+            keep = autonomy.hand_back(self.safety, now_s)
+            if keep is not None:
+                # One hold that sets the gripper's target (a hold keeps it from then on, as the operator's commands
+                # without a gripper opening do); the controller's commands resume on the next tick.
+                command = ArmCommand(now_s, None, keep, CommandSource.HOLD, self.controller.mode,
+                                     reason="grasp ended: the gripper keeps the routine's opening")
         decision = self.safety.tick(command, now_s)
         return TickRecord(now_s, command, decision, (time.perf_counter() - t0) * 1e3)
