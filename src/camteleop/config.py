@@ -329,7 +329,8 @@ class SpotConfig(_Section):
     port: int = _opt(443, min=1, max=65535, doc="secure gRPC port (a simulated Spot prints its own)")
     ca_cert: str | None = _opt(None, doc="CA certificate file for the robot (None: Boston Dynamics' bundled CA)")
     frame: str = _opt("body", choices=("body", "flat_body", "odom"), doc="frame the arm pose commands are sent in")
-    trajectory_duration_s: float = _opt(0.25, min=0.02, max=5.0, doc="duration of each streamed arm trajectory")
+    trajectory_duration_s: float = _opt(0.1, min=0.02, max=5.0, doc="duration of each streamed arm trajectory (the "
+                                        "arm lags the stream by about this plus the link's delay)")
     command_rate_hz: float = _opt(20.0, min=0.5, max=500.0, doc="most arm commands sent per second (latest wins)")
     state_rate_hz: float = _opt(50.0, min=1.0, max=500.0, doc="robot state polls per second")
     use_joint_commands: bool = _opt(False, doc="send the safety layer's verified joints (arm_joint_command) "
