@@ -105,10 +105,11 @@ def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path |
         safety = SafetyLayer(robot, robot.scene, cfg.safety, planner_seed=seed)
         autonomy = SimAutonomy(robot, cfg)  # the operator may switch modes at any time
         phases = (manual_task if mode == "manual" else semi_task)(robot.scene, objects, cfg.grasp)
+        controller = SharedController(cfg.control)
 
         def view() -> OperatorView:
             state = safety.robot_state or robot.state()
-            return OperatorView(state.body_T_hand, autonomy.routine.running)
+            return OperatorView(state.body_T_hand, autonomy.routine.running, controller.mode)
 
         operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode}")
         source = SyntheticSource(cfg.camera, operator, seed=seed)
@@ -116,7 +117,6 @@ def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path |
             calibration = calibration_for(cfg, source)
             pipeline = PerceptionPipeline(cfg, calibration.camera_T_marker, ScriptedBodyTracker(source, seed=seed + 1),
                                           ScriptedHandTracker(source, seed=seed + 2))
-            controller = SharedController(cfg.control)
             loop = TeleopLoop(cfg, pipeline, controller, safety, autonomy)
             _simulate(cfg, loop, robot, source, operator, run, video_dir, max_time_s)
             pipeline.close()

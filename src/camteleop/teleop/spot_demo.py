@@ -96,17 +96,17 @@ def run_spot_mode(cfg: Config, mode: str, scenario: str, seed: int,
         autonomy = SpotAutonomy(robot, safety, cfg, scene)
         phases = (manual_task if mode == "manual" else semi_task)(scene, objects, cfg.grasp)
         initial = robot.state()
+        controller = SharedController(cfg.control)
 
         def view() -> OperatorView:
             # Runs on the camera thread: the safety layer's last state, never a robot read of its own.
             state = safety.robot_state or initial
-            return OperatorView(state.body_T_hand, autonomy.routine.running)
+            return OperatorView(state.body_T_hand, autonomy.routine.running, controller.mode)
 
         operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode} on Spot")
         source = SyntheticSource(cfg.camera, operator, seed=seed)
         recorder = _Recorder(cfg, source, run)
         stop = threading.Event()
-        controller = SharedController(cfg.control)
 
         def loop_for(opened: FrameSource) -> TeleopLoop:
             calibration = calibration_for(cfg, opened)

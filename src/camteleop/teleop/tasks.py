@@ -16,7 +16,7 @@ from camteleop.autonomy.grasp import OBJECT_MODELS, plan_topdown_grasp, shoulder
 from camteleop.config import GraspConfig
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
-from camteleop.types import Gesture
+from camteleop.types import ControlMode, Gesture
 from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
 
 #: Where the operator holds the gripper between tasks (body frame, metres).
@@ -33,6 +33,9 @@ BOX_SLOTS_M = ((0.10, 0.05), (-0.04, 0.07))
 #: neck stops on it.
 MANUAL_JAW_CLEARANCE_M = 0.02
 THIN_M, THIN_JAW_CLEARANCE_M = 0.05, 0.035  # objects narrower than THIN_M get THIN_JAW_CLEARANCE_M
+#: A person waits for the robot's hand to come this close to where the wrist sent it before the next step of a
+#: carry (the lift before going sideways, above the box before lowering), metres.
+REACH_M = 0.04
 #: Where a person pauses the open jaws on the way down to a grasp: their tips a few centimetres above the object.
 JUST_ABOVE_M = np.array([0.0, 0.0, 0.08])
 
@@ -68,9 +71,10 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
     release = np.array([box[0], box[1], max(box[2] + hand_above_bottom + RELEASE_GAP_M, rim_z + RIM_CLEARANCE_M)])
     return [
-        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False),
+        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
-        MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.5, correct=False),
+        MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.5, correct=False,
+               reach_m=REACH_M),
         Show(G.NONE, 0.5, "hand out of view while carrying (the gripper must stay closed)"),
         MoveTo(release, shoulder_yaw_rad(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
         Show(G.OPEN_PALM, 1.0, "release"),
@@ -81,7 +85,8 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
 
 def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) -> list[Phase]:
     """One finger for manual mode; for each object: aim above it, descend, fist, carry, open palm."""
-    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.ONE, 1.0, "one finger: manual mode"),
+    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"),
+                           Show(G.ONE, 1.0, "one finger: manual mode", until_mode=ControlMode.MANUAL),
                            MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
     for slot, name in enumerate(objects):
         model = OBJECT_MODELS[scene.object(name).label]
@@ -106,7 +111,8 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
 
 def semi_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) -> list[Phase]:
     """Two fingers for semi-autonomous mode; for each object: hand over it, fist, wait, carry, open palm."""
-    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"), Show(G.TWO, 1.0, "two fingers: semi mode"),
+    phases: list[Phase] = [Show(G.OPEN_PALM, 0.6, "hand in view"),
+                           Show(G.TWO, 1.0, "two fingers: semi mode", until_mode=ControlMode.SEMI),
                            MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4)]
     for slot, name in enumerate(objects):
         top = _object_top_body(scene, name)

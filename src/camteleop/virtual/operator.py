@@ -20,7 +20,7 @@ import numpy as np
 from camteleop.config import ControlConfig
 from camteleop.control.mapping import axis_matrix
 from camteleop.geometry import FloatArray, Pose
-from camteleop.types import Gesture
+from camteleop.types import ControlMode, Gesture
 from camteleop.virtual.script import OperatorTruth, minimum_jerk
 
 log = logging.getLogger(__name__)
@@ -28,10 +28,14 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class OperatorView:
-    """What the operator can see of the robot: its hand pose and whether the grasp routine is running."""
+    """What the operator can see of the robot: its hand pose, whether the grasp routine runs, the mode shown.
+
+    ``mode`` is the control mode the operator's display shows (None: the operator cannot see it).
+    """
 
     body_T_hand: Pose
     auto_running: bool = False
+    mode: ControlMode | None = None
 
 
 class Phase(abc.ABC):
@@ -70,6 +74,7 @@ class MoveTo(Phase):
     min_move_s: float = 0.6
     tolerance_m: float = 0.015
     wait_s: float = 6.0
+    reach_m: float | None = None
 
     def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
         """See :meth:`Phase.goal`."""
@@ -79,24 +84,33 @@ class MoveTo(Phase):
         """See :meth:`Phase.finished`.
 
         A correcting operator also waits (up to ``wait_s`` more) until the robot's hand is within
-        ``tolerance_m`` of the goal, as a person watching the robot would before the next step.
+        ``tolerance_m`` of the goal, as a person watching the robot would before the next step. One that does not
+        correct waits the same way for the hand to come within ``reach_m`` when that is set (a robot that lags
+        behind the wrist on a slow link has not lifted the object yet when the wrist is up).
         """
         due = self.move_s + self.hold_s
         if elapsed_s < due:
             return False
-        if not self.correct or elapsed_s >= due + self.wait_s:
+        tolerance = self.tolerance_m if self.correct else self.reach_m
+        if tolerance is None or elapsed_s >= due + self.wait_s:
             return True
-        return float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation)) < self.tolerance_m
+        return float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation)) < tolerance
 
 
 @dataclass
 class Show(Phase):
-    """Keep the hand where it is and show a gesture for a while (``Gesture.NONE``: hide the hand)."""
+    """Keep the hand where it is and show a gesture for a while (``Gesture.NONE``: hide the hand).
+
+    With ``until_mode`` the operator keeps showing it (up to ``timeout_s``) until the display shows that mode, as
+    a person selecting a mode does when a low camera rate or a dropped frame made the robot miss the gesture.
+    """
 
     gesture: Gesture
     duration_s: float
     label: str
     correct: bool = False
+    until_mode: ControlMode | None = None
+    timeout_s: float = 6.0
     _hold: tuple[FloatArray, float] | None = None
 
     def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
@@ -106,7 +120,11 @@ class Show(Phase):
 
     def finished(self, elapsed_s: float, view: OperatorView) -> bool:
         """See :meth:`Phase.finished`."""
-        return elapsed_s >= self.duration_s
+        if elapsed_s < self.duration_s:
+            return False
+        if self.until_mode is None or view.mode is None or elapsed_s >= self.timeout_s:
+            return True
+        return view.mode is self.until_mode
 
 
 @dataclass
