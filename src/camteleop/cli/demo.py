@@ -7,7 +7,8 @@ shared control, the grasp routine, the safety layer) against the simulated Spot,
 
 ``--robot spot --hostname H --port P [--ca-cert FILE]`` runs the same task live, on wall time, against a Spot (in
 practice ``camteleop sim-spot``; credentials from ``BOSDYN_CLIENT_USERNAME``/``BOSDYN_CLIENT_PASSWORD`` or a
-prompt); the report says which objects the robot's world object service has in the box.
+prompt); the report says which objects the robot's world object service has in the box; ``--video`` puts Spot's
+hand camera beside the operator's view.
 
 ``--perception-only`` runs just the camera half on the scripted operator and scores it against the truth
 (``report.json``, ``observations.jsonl``, ``wrist.png``).
@@ -40,7 +41,8 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor, tracker and detector noise")
     p.add_argument("--mode", choices=("manual", "semi", "both"), default="both", help="which mode(s) to run")
     p.add_argument("--scenario", default="paper", help="paper (two objects), short (one object) or cluttered")
-    p.add_argument("--video", action="store_true", help="also write an annotated video per mode (--robot sim)")
+    p.add_argument("--video", action="store_true",
+                   help="also write an annotated video per mode (--robot spot: beside Spot's hand camera)")
     p.add_argument("--robot", choices=("sim", "spot"), default="sim",
                    help="sim: the in-process simulation on simulated time (default); spot: live against a Spot")
     p.add_argument("--hostname", help="Spot's address (--robot spot; default spot.hostname)")
@@ -72,15 +74,13 @@ def _on_spot(args: argparse.Namespace, cfg: Config, modes: tuple[str, ...]) -> i
     from camteleop.robots.spot import SpotError
     from camteleop.teleop.spot_demo import run_spot_demo
 
-    if args.video:
-        log.warning("--video is not recorded with --robot spot (the robot's camera view is on the robot)")
     spot = cfg.spot
     spot = dataclasses.replace(spot, hostname=args.hostname or spot.hostname,
                                port=args.port if args.port is not None else spot.port,
                                ca_cert=args.ca_cert or spot.ca_cert)
     cfg = dataclasses.replace(cfg, spot=spot)
     try:
-        report = run_spot_demo(cfg, modes, args.scenario, args.seed, args.out)
+        report = run_spot_demo(cfg, modes, args.scenario, args.seed, args.out, args.video)
     except SpotError as exc:
         log.error("demo --robot spot: %s", exc)
         return 2

@@ -207,7 +207,8 @@ class _CameraThread(threading.Thread):
     """Owns the source: opens it, builds the loop on it, then reads and perceives until told to stop."""
 
     def __init__(self, source: FrameSource, loop_for: Callable[[FrameSource], TeleopLoop], lock: threading.Lock,
-                 clock: Callable[[], float], stop: threading.Event, want_view: bool) -> None:
+                 clock: Callable[[], float], stop: threading.Event, want_view: bool,
+                 on_view: Callable[[np.ndarray], None] | None = None) -> None:
         super().__init__(name="camera", daemon=True)  # a driver stuck in read() must not keep the process alive
         self.source = source
         self.loop_for = loop_for
@@ -215,6 +216,7 @@ class _CameraThread(threading.Thread):
         self.clock = clock
         self.stop = stop
         self.want_view = want_view
+        self.on_view = on_view
         self.ready: Future[TeleopLoop] = Future()
         self.frames = 0
         self.timeouts = 0
@@ -282,18 +284,22 @@ class _CameraThread(threading.Thread):
                 obs = loop.pipeline.process(frame)
             with self.lock:
                 obs = loop.accept(obs, now)
-            if self.want_view and frame is not None:
+            if (self.want_view or self.on_view is not None) and frame is not None:
                 view = draw_overlay(frame.color, obs, frame.intrinsics, loop.pipeline.camera_T_marker,
                                     loop.cfg.marker.size_m)
-                with self._view_lock:
-                    self._view = view
+                if self.on_view is not None:
+                    self.on_view(view)
+                if self.want_view:
+                    with self._view_lock:
+                        self._view = view
         self.stop.set()
 
 
 def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource, robot: RobotBackend, *,
              physics: Callable[[float], float] | None = None, duration_s: float | None = None,
              stop_event: threading.Event | None = None, window: OperatorWindow | None = None,
-             on_tick: Callable[[TeleopLoop, TickRecord], None] | None = None) -> LiveStats:
+             on_tick: Callable[[TeleopLoop, TickRecord], None] | None = None,
+             on_view: Callable[[np.ndarray], None] | None = None) -> LiveStats:
     """Run the teleoperation loop live until Ctrl-C, window close, ``duration_s``, source end or ``stop_event``.
 
     Args:
@@ -310,6 +316,7 @@ def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource,
         stop_event: Set it (from any thread) to stop the run.
         window: Show the operator view here (None: headless). Create it on the calling thread.
         on_tick: Called after each tick on the calling thread (telemetry, tests, custom stop conditions).
+        on_view: Called on the camera thread with every frame's operator view with overlays (RGB; a video).
 
     Returns:
         The run's statistics; also logged as one line.
@@ -324,7 +331,7 @@ def run_live(loop_for: Callable[[FrameSource], TeleopLoop], source: FrameSource,
     def clock() -> float:
         return time.monotonic() - t0  # one clock for observations and ticks, starting near zero for the logs
 
-    camera = _CameraThread(source, loop_for, lock, clock, stop, want_view=window is not None)
+    camera = _CameraThread(source, loop_for, lock, clock, stop, want_view=window is not None, on_view=on_view)
     stats = LiveStats()
     work_ms: list[float] = []
     loop: TeleopLoop | None = None
