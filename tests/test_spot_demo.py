@@ -64,10 +64,6 @@ def test_demo_on_spot_places_the_can(server, credentials, tmp_path, mode):
         # Detection on the served segmentation, our check of the plan, then Spot's own PickObjectInImage.
         stages = [g["stage"] for g in summary["grasps"]]
         assert "spot_grasp" in stages and "succeeded" in stages, summary["grasps"]
-    if summary["placed"] != ["chips_can"]:
-        # Known limit (README): on a loaded 2-core CPU the live run does not put the can in the box reliably
-        # yet (manual placed it in 1 of 3 runs; semi grasps it through Spot's API but has not placed it).
-        pytest.xfail(f"{mode} on Spot did not place the can this run (known limit)")
     assert summary["placed"] == ["chips_can"], summary
     assert report["success"]["overall"]
     assert server.robot.snapshot().stowed  # the session ended with the arm stowed
