@@ -391,6 +391,23 @@ def test_an_object_pushed_against_the_still_arm_does_not_freeze_it(layer: Safety
     assert robot.state().body_T_hand.translation[2] > hand.translation[2] + 0.05
 
 
+def test_a_lagging_arm_is_re_read_but_the_gripper_keeps_its_target(layer: SafetyLayer, robot: SimRobot) -> None:
+    """Jaws stopped on a held object measure open: re-seeding from the arm must not make that the target."""
+    run = Run(layer, robot)
+    run.ticks(30, lambda t: ArmCommand(t, None, 0.0, CommandSource.MANUAL, ControlMode.MANUAL))
+    assert run.decisions[-1].sent.gripper_open_fraction == 0.0
+    moved = np.array(READY_Q_RAD) + np.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0])
+    robot.set_arm_qpos(moved, 0.4)  # the arm 0.4 rad from its command, the jaws held 40 % open
+    d = run.ticks(1, lambda t: None)
+    assert np.allclose(d.sent.q_arm_rad, moved, atol=0.01), "re-seeded from the measured joints"
+    assert d.sent.gripper_open_fraction == 0.0, "the gripper kept its target"
+    # An explicit resync (something else moved the robot) takes the measured opening too.
+    robot.set_arm_qpos(moved, 0.4)
+    layer.resync()
+    d = run.ticks(1, lambda t: None)
+    assert d.sent.gripper_open_fraction == pytest.approx(0.4, abs=0.05)
+
+
 def test_reengagement_after_a_loss_is_slow_or_planned(layer: SafetyLayer, robot: SimRobot) -> None:
     start = robot.state().body_T_hand.translation
     run = Run(layer, robot, PhysicsClearance(robot))

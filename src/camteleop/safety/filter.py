@@ -240,6 +240,7 @@ class _State:
     dq_prev: NDArray[np.float64] = field(default_factory=lambda: np.zeros(NUM_ARM_JOINTS))
     gripper: float = 0.0
     resync: bool = True
+    reread_jaw: bool = True  # the re-seed also takes the measured jaw opening as the gripper's target
     engaged: bool = False
     slow_since_s: float | None = None  # re-engaging since (speed ramps up from reengage_speed_m_s)
     last_target_s: float = -math.inf
@@ -367,8 +368,12 @@ class SafetyLayer:
         log.debug("safety: contacts allowed with %s", list(names) or "nothing")
 
     def resync(self) -> None:
-        """Re-read the robot's joints on the next tick (after the robot was moved by something else)."""
-        self._s.resync = True
+        """Re-read the robot's joints and jaw on the next tick (after the robot was moved by something else).
+
+        The re-seeds the layer makes by itself (an arm lagging its commands, a robot that did not answer) keep
+        the gripper's target.
+        """
+        self._s.resync = self._s.reread_jaw = True
 
     # ---- reporting --------------------------------------------------------------------------------------
 
@@ -462,9 +467,12 @@ class SafetyLayer:
                           "from the measured joints", float(np.max(np.abs(state.q_arm_rad - s.q_cmd))))
             s.q_cmd = state.q_arm_rad.copy()
             s.hand_cmd, s.hand_pose = self.ik.hand_rt(s.q_cmd, state.gripper_open_fraction), None
-            s.gripper = state.gripper_open_fraction
+            if s.reread_jaw:
+                # Otherwise the gripper keeps its target: jaws stopped on a held object measure open, and that
+                # opening as the target would squeeze nothing (the object slips out).
+                s.gripper = state.gripper_open_fraction
             s.dq_prev = np.zeros(NUM_ARM_JOINTS)
-            s.resync, s.plan = False, None
+            s.resync, s.reread_jaw, s.plan = False, False, None
 
         # Deadman / staleness.
         if cmd is None:

@@ -232,7 +232,6 @@ class TeleopLoop:
         self._command: ArmCommand | None = None
         self._grasping: str | None = None
         self._routine_ran = False
-        self._kept_gripper: float | None = None  # the routine's opening, until the operator commands the gripper
         self._sync_countdown = 0
 
     def observe(self, frame: RGBDFrame | None, now_s: float) -> OperatorObservation:
@@ -281,21 +280,16 @@ class TeleopLoop:
             self._sync_countdown = 10
         self._sync_countdown -= 1
         command = self._command
-        if command is not None and command.gripper_open_fraction is not None:
-            self._kept_gripper = None  # the operator commands the gripper again
         if autonomy is not None and autonomy.routine.running and state is not None:
-            self._routine_ran, self._kept_gripper = True, None
+            self._routine_ran = True
             command = autonomy.routine.step(state, now_s) or ArmCommand.hold(now_s, ControlMode.AUTO, "grasp ended")
         elif self._routine_ran and autonomy is not None:
             self._routine_ran = False
-            self._kept_gripper = autonomy.hand_back(self.safety, now_s)
-            if self._kept_gripper is not None:  # a hold that sets the gripper's target; the operator's commands follow
-                command = ArmCommand(now_s, None, self._kept_gripper, CommandSource.HOLD, self.controller.mode,
+            keep = autonomy.hand_back(self.safety, now_s)
+            if keep is not None:
+                # One hold that sets the gripper's target (a hold keeps it from then on, as the operator's commands
+                # without a gripper opening do); the controller's commands resume on the next tick.
+                command = ArmCommand(now_s, None, keep, CommandSource.HOLD, self.controller.mode,
                                      reason="grasp ended: the gripper keeps the routine's opening")
-        if self._kept_gripper is not None and command is not None and command.gripper_open_fraction is None:
-            # The operator's commands keep the gripper; the routine's opening is what they keep. Spelled out on
-            # each command, because the safety layer re-seeds its gripper target from the measured opening when it
-            # re-reads the joints of an arm that lags its commands (the jaws stopped on the object: no grip left).
-            command = dataclasses.replace(command, gripper_open_fraction=self._kept_gripper)
         decision = self.safety.tick(command, now_s)
         return TickRecord(now_s, command, decision, (time.perf_counter() - t0) * 1e3)
