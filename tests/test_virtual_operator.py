@@ -9,13 +9,14 @@ from hypothesis import strategies as st
 
 from camteleop.cameras import EndOfStream, open_source
 from camteleop.cameras.synthetic import SyntheticSource
-from camteleop.config import CameraConfig
+from camteleop.config import CameraConfig, ControlConfig
 from camteleop.errors import CameraError, InvalidInputError
-from camteleop.geometry import rotation_from_rotvec
+from camteleop.geometry import Pose, rotation_from_rotvec
 from camteleop.perception.gestures import GeometricGestureClassifier
 from camteleop.perception.orientation import palm_orientation
 from camteleop.types import Gesture, HandLandmarks
 from camteleop.virtual.hand_model import GESTURE_DIGITS, gesture_landmarks_m
+from camteleop.virtual.operator import CheckHeld, MoveTo, OperatorView, Show, VirtualOperator
 from camteleop.virtual.script import Keyframe, OperatorScript, demo_script, minimum_jerk
 from camteleop.virtual.trackers import ScriptedBodyTracker, ScriptedHandTracker, TrackerNoise
 
@@ -117,3 +118,67 @@ def test_tracker_noise_is_validated() -> None:
         TrackerNoise(dropout_prob=1.5)
     with pytest.raises(InvalidInputError, match="pixel_sigma_px"):
         TrackerNoise(pixel_sigma_px=-1)
+
+
+class _Robot:
+    """What the reactive operator sees: a hand that reaches every goal at once, a can that a slipped grasp pushed."""
+
+    def __init__(self) -> None:
+        self.hand = np.array([0.6, 0.0, 0.3])
+        self.can = np.array([0.72, 0.16, -0.12])
+        self.holding: bool | None = False
+
+    def view(self) -> OperatorView:
+        return OperatorView(Pose(translation=self.hand), holding=self.holding, objects_p_body={"can": self.can})
+
+
+def _grasp_phases() -> list:
+    return [MoveTo(np.zeros(3), 0.0, Gesture.OPEN_PALM, "above", on_object=("can", np.array([0.0, 0.0, 0.3]))),
+            Show(Gesture.FIST, 0.5, "fist"),
+            MoveTo(np.zeros(3), 0.0, Gesture.FIST, "lift", correct=False, on_object=("can", np.array([0, 0, 0.5]))),
+            CheckHeld(Gesture.FIST, 0.3, "did it come up?", back=3, tries=2),
+            Show(Gesture.OPEN_PALM, 0.5, "release")]
+
+
+def _run(robot: _Robot, operator: VirtualOperator, until_s: float, on_phase=None) -> list[str]:
+    labels: list[str] = []
+    t = 0.0
+    while t < until_s and not operator.done:
+        operator.at(t)
+        phase = operator.phase
+        if phase is not None and (not labels or labels[-1] != phase.label):
+            labels.append(phase.label)
+            if on_phase is not None:
+                on_phase(phase.label)
+        if isinstance(phase, MoveTo):
+            robot.hand = np.asarray(phase.p_body, float).copy()  # the robot reaches it
+        t += 1 / 30
+    return labels
+
+
+def test_operator_aims_again_at_the_object_where_it_is_when_a_grasp_slipped() -> None:
+    robot = _Robot()
+    aims: list[np.ndarray] = []
+
+    def moved(label: str) -> None:
+        if label == "above":
+            aims.append(robot.hand.copy())
+            robot.can = robot.can + np.array([-0.05, 0.0, 0.0])  # every failed grasp pushes the can 5 cm
+
+    operator = VirtualOperator(_grasp_phases(), ControlConfig(), robot.view)
+    labels = _run(robot, operator, 60.0, moved)
+    # Two tries more, then the operator goes on (a person gives up rather than loop for ever).
+    assert labels == ["above", "fist", "lift", "did it come up?"] * 3 + ["release"]
+    assert operator.done
+    first_aim = operator.phases[0]
+    assert isinstance(first_aim, MoveTo)
+    # Each try aims where the can stands then (it was pushed 5 cm after each aim was taken).
+    np.testing.assert_allclose(first_aim.p_body, np.array([0.62, 0.16, 0.18]), atol=1e-9)
+
+
+@pytest.mark.parametrize("holding", [True, None])
+def test_operator_goes_on_when_the_grasp_held_or_nobody_can_tell(holding: bool | None) -> None:
+    robot = _Robot()
+    robot.holding = holding
+    operator = VirtualOperator(_grasp_phases(), ControlConfig(), robot.view)
+    assert _run(robot, operator, 60.0) == ["above", "fist", "lift", "did it come up?", "release"]

@@ -17,7 +17,7 @@ from camteleop.config import GraspConfig
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
 from camteleop.types import ControlMode, Gesture
-from camteleop.virtual.operator import FollowRobot, MoveTo, Phase, Show
+from camteleop.virtual.operator import CheckHeld, FollowRobot, MoveTo, Phase, Show
 
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
@@ -32,8 +32,9 @@ RELEASE_GAP_M = 0.03
 BOX_SLOTS_M = ((0.05, 0.05), (-0.07, 0.06))
 #: Room a person leaves between the fixed jaw and the object when aiming by hand (the routine leaves
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
-#: neck stops on it.
-MANUAL_JAW_CLEARANCE_M = 0.02
+#: neck stops on it; with 2 cm beside the can the closing jaw pushed the can that far, the arm yielded up and
+#: away by 3-4 cm instead of the can sliding, and the jaws held only its rim (it slipped out on the lift).
+MANUAL_JAW_CLEARANCE_M = 0.012
 THIN_M, THIN_JAW_CLEARANCE_M = 0.05, 0.035  # objects narrower than THIN_M get THIN_JAW_CLEARANCE_M
 #: A person waits for the robot's hand to come this close to where the wrist sent it before the next step of a
 #: carry (the lift before going sideways, above the box before lowering), metres.
@@ -58,11 +59,22 @@ def _box_floor_body(scene: SceneSpec) -> np.ndarray:
     return np.array([box.pos_m[0], box.pos_m[1], floor_z])
 
 
-def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
-                  slot: int) -> list[Phase]:
-    """Lift, go around the other objects to the box, lower the object into it and let go.
+def _base_body(scene: SceneSpec, name: str) -> np.ndarray:
+    """Where an object's base centre stands at the start, body frame."""
+    return np.subtract(scene.object(name).pos_m, (0.0, 0.0, BODY_HEIGHT_M))
 
-    The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame).
+
+def _at(scene: SceneSpec, name: str, p_body: np.ndarray) -> tuple[str, np.ndarray]:
+    """A ``MoveTo.on_object`` aim: ``p_body`` as an offset from the object's base, so it follows the object."""
+    return name, np.asarray(p_body, float) - _base_body(scene, name)
+
+
+def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: float, gesture: Gesture,
+                  slot: int, retry_back: int) -> list[Phase]:
+    """Lift, check the object came along, go around the other objects to the box, lower it into it, let go.
+
+    The object goes to the box's ``slot``-th place; ``p_grasp`` is where the hand holds it (body frame). When the
+    object did not come up, the operator goes back ``retry_back`` phases before the lift and tries again.
     """
     floor = _box_floor_body(scene)
     box = floor + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
@@ -72,7 +84,9 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
     release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
     return [
-        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M),
+        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M,
+               on_object=_at(scene, name, up)),
+        CheckHeld(gesture, 0.3, f"did the {name} come up?", back=retry_back + 1),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
         MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.5, correct=False,
                reach_m=REACH_M),
@@ -96,15 +110,16 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
         aim = dataclasses.replace(grasp, jaw_clearance_m=max(grasp.jaw_clearance_m, room))
         plan = plan_topdown_grasp(name, _object_top_body(scene, name), model, aim)
         yaw = shoulder_yaw_rad(plan.body_T_grasp.translation)
+        pregrasp, grasp_p = plan.body_T_pregrasp.translation, plan.body_T_grasp.translation
         phases += [
-            MoveTo(plan.body_T_pregrasp.translation, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8),
+            MoveTo(pregrasp, yaw, G.OPEN_PALM, f"above the {name}", hold_s=0.8, on_object=_at(scene, name, pregrasp)),
             # Stop with the jaws just above the object and line them up, then the last few centimetres.
-            MoveTo(plan.body_T_grasp.translation + JUST_ABOVE_M, yaw, G.OPEN_PALM, f"just above the {name}",
-                   speed_mps=0.15, hold_s=1.0),
-            MoveTo(plan.body_T_grasp.translation, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.08,
-                   hold_s=1.2),
+            MoveTo(grasp_p + JUST_ABOVE_M, yaw, G.OPEN_PALM, f"just above the {name}", speed_mps=0.15, hold_s=1.0,
+                   on_object=_at(scene, name, grasp_p + JUST_ABOVE_M)),
+            MoveTo(grasp_p, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.08, hold_s=1.2,
+                   on_object=_at(scene, name, grasp_p)),
             Show(G.FIST, 1.2, f"fist: close on the {name}"),
-            *_carry_to_box(scene, name, plan.body_T_grasp.translation, yaw, G.FIST, slot),
+            *_carry_to_box(scene, name, grasp_p, yaw, G.FIST, slot, retry_back=4),
         ]
     phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
     return phases
@@ -121,10 +136,11 @@ def semi_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) ->
         p_grasp = plan_topdown_grasp(name, top, OBJECT_MODELS[scene.object(name).label], grasp).body_T_grasp.translation
         above = top + np.array([0.0, 0.0, grasp.approach_height_m + 0.12])
         phases += [
-            MoveTo(above, shoulder_yaw_rad(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8),
+            MoveTo(above, shoulder_yaw_rad(top), G.OPEN_PALM, f"over the {name}", hold_s=0.8,
+                   on_object=_at(scene, name, above)),
             Show(G.FIST, 0.6, f"fist over the {name}: grasp it"),
             FollowRobot(G.FIST, "the robot grasps; the hand follows"),
-            *_carry_to_box(scene, name, p_grasp, shoulder_yaw_rad(top), G.FIST, slot),
+            *_carry_to_box(scene, name, p_grasp, shoulder_yaw_rad(top), G.FIST, slot, retry_back=3),
         ]
     phases.append(MoveTo(HOME_BODY_M, 0.0, G.OPEN_PALM, "home", speed_mps=0.4))
     return phases

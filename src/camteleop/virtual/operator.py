@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import abc
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,14 +28,17 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class OperatorView:
-    """What the operator can see of the robot: its hand pose, whether the grasp routine runs, the mode shown.
+    """What the operator can see: the robot's hand pose, whether the grasp routine runs, the mode shown, ...
 
-    ``mode`` is the control mode the operator's display shows (None: the operator cannot see it).
+    ``mode`` is the control mode the operator's display shows, ``holding`` whether the gripper visibly holds
+    something, ``objects_p_body`` where the objects stand (base centres, body frame); None: not seen.
     """
 
     body_T_hand: Pose
     auto_running: bool = False
     mode: ControlMode | None = None
+    holding: bool | None = None
+    objects_p_body: Mapping[str, FloatArray] | None = None
 
 
 class Phase(abc.ABC):
@@ -51,6 +54,11 @@ class Phase(abc.ABC):
     @abc.abstractmethod
     def finished(self, elapsed_s: float, view: OperatorView) -> bool:
         """Whether the phase is over."""
+
+    def next_step(self, view: OperatorView) -> int:
+        """Where the task goes on when this phase is finished: the next phase (1), or back (negative)."""
+        del view
+        return 1
 
     correct = False  # close the loop on the robot's hand (small corrections, as a person does)
     move_s = 0.0  # the minimum-jerk move to the goal takes this long (0: hold the current wrist)
@@ -75,6 +83,15 @@ class MoveTo(Phase):
     tolerance_m: float = 0.015
     wait_s: float = 6.0
     reach_m: float | None = None
+    #: Aim relative to an object as it stands when the phase starts: (name, offset from its base centre).
+    on_object: tuple[str, FloatArray] | None = None
+
+    def aim(self, view: OperatorView) -> None:
+        """Re-aim at the object where it stands now (it may have been pushed by a failed grasp)."""
+        if self.on_object is not None and view.objects_p_body is not None:
+            name, offset = self.on_object
+            if name in view.objects_p_body:
+                self.p_body = np.asarray(view.objects_p_body[name], float) + offset
 
     def goal(self, view: OperatorView) -> tuple[FloatArray, float]:
         """See :meth:`Phase.goal`."""
@@ -125,6 +142,26 @@ class Show(Phase):
         if self.until_mode is None or view.mode is None or elapsed_s >= self.timeout_s:
             return True
         return view.mode is self.until_mode
+
+
+@dataclass
+class CheckHeld(Show):
+    """Glance at the gripper (a short :class:`Show`): if it visibly holds nothing, go back ``back`` phases.
+
+    A person whose grasp slipped opens the hand and aims again, at most ``tries`` times; a backend that cannot
+    tell whether the gripper holds something (``holding`` None) is trusted.
+    """
+
+    back: int = 1
+    tries: int = 2
+
+    def next_step(self, view: OperatorView) -> int:
+        """See :meth:`Phase.next_step`."""
+        if view.holding is not False or self.tries <= 0:
+            return 1
+        self.tries -= 1
+        log.info("virtual operator: the grasp slipped; trying again (%d more tries)", self.tries)
+        return -self.back
 
 
 @dataclass
@@ -203,7 +240,7 @@ class VirtualOperator:
             self._start(0, t_s, view)
         phase = self.phase
         while phase is not None and phase.finished(t_s - self._phase_t0, view):
-            self._start(self._i + 1, t_s, view)
+            self._start(self._i + phase.next_step(view), t_s, view)
             phase = self.phase
         if phase is None:
             self.done = True
@@ -249,6 +286,8 @@ class VirtualOperator:
         self._yaw0 = self._yaw1
         if isinstance(phase, Show):
             phase._hold = (self._offset + self._scale * self._a @ self._wrist, self._yaw1)
+        if isinstance(phase, MoveTo):
+            phase.aim(view)
         p_goal_body, yaw = phase.goal(view)
         self._goal_marker = self.marker_from_body(p_goal_body)
         self._yaw1 = yaw
