@@ -22,9 +22,10 @@ from camteleop.virtual.operator import CheckHeld, FollowRobot, MoveTo, Phase, Sh
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
-#: The held object's bottom above the box floor when the operator opens the hand: released higher, a tall
-#: bottle tips over as the jaw opens and hangs on it by its neck.
-RELEASE_GAP_M = 0.03
+#: The held object's bottom above the box floor when the operator opens the hand: released higher (8 cm, and
+#: still at 3 cm on some seeds), the opening jaw kicked a tall bottle's neck sideways and it tipped over and hung
+#: on the jaw by its neck.
+RELEASE_GAP_M = 0.01
 #: Where in the box the hand lets go of each object, (x, y) from the box's centre in metres: apart (an object
 #: released on top of another tips over and is thrown out), and where the opening jaw has room inside the
 #: walls: it swings away from the shoulder, towards the box's far (right) wall, and its pads pass within 1 cm
@@ -84,8 +85,7 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
     release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
     return [
-        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M,
-               on_object=_at(scene, name, up)),
+        MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M),
         CheckHeld(gesture, 0.3, f"did the {name} come up?", back=retry_back + 1),
         MoveTo(via, shoulder_yaw_rad(via), gesture, "carry around the table", speed_mps=0.5, hold_s=0.0, correct=False),
         MoveTo(above_box, shoulder_yaw_rad(box), gesture, "above the box", speed_mps=0.5, hold_s=0.5, correct=False,
