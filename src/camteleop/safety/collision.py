@@ -121,6 +121,12 @@ class CollisionModel:
         self._excluded: frozenset[str] = frozenset()
         #: Counts changes of the scene (object poses, allowed contacts): contacts computed before are stale.
         self.version = 0
+        self._scene_state: tuple[int, tuple[frozenset[str], bytes]] | None = None  # (version, scene_state())
+        g = np.arange(m.ngeom)
+        #: Per geom pair ``[g1, g2]``: one key for both orders, ``min(g1, g2) * ngeom + max(g1, g2)``.
+        self.pair_key = np.minimum.outer(g, g) * int(m.ngeom) + np.maximum.outer(g, g)
+        #: Per geom pair: both geoms move with the arm (a self-collision pair).
+        self.pair_self = np.logical_and.outer(self.geom_moving, self.geom_moving)
         self.set_configuration(np.zeros(NUM_ARM_JOINTS), 0.0)
 
     def _compile(self, mujoco: Any, proxies: bool) -> Any:
@@ -200,8 +206,13 @@ class CollisionModel:
 
     def scene_state(self) -> tuple[frozenset[str], bytes]:
         """What can change in the scene: the excluded objects and the objects' poses (to compare two models)."""
+        cached = self._scene_state
+        if cached is not None and cached[0] == self.version:  # both setters below count the version
+            return cached[1]
         bodies = list(self._object_body.values())
-        return self._excluded, self.model.body_pos[bodies].tobytes() + self.model.body_quat[bodies].tobytes()
+        state = self._excluded, self.model.body_pos[bodies].tobytes() + self.model.body_quat[bodies].tobytes()
+        self._scene_state = (self.version, state)
+        return state
 
     def set_excluded_objects(self, names: Iterable[str]) -> None:
         """Let the arm touch these objects (their contacts are switched off); all others are obstacles."""

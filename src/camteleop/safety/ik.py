@@ -173,13 +173,16 @@ class CollisionLimit:
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
         self.push = True
-        #: Per geom pair, the distance at the measured joints (None: no measurement). Where the measured arm
-        #: is closer than the command (servos lag and cut corners), the difference is added to that pair's
-        #: margin, so that the arm itself, not only its command, keeps the margin.
-        self.measured_minima: dict[int, float] | None = None
-        self.lag_offsets: dict[int, float] = {}
-        self._measured_above = math.inf
         self._ngeom = int(collision.model.ngeom)
+        self._pair_key = collision.pair_key
+        self._pair_margin = np.where(collision.pair_self, self.self_margin_m, self.margin_m)
+        # Per pair key: the smallest distance at the measured joints (inf: none within the detection distance),
+        # the keys measured (None: no measurement), and a scratch array for the command's minima.
+        self._measured_min = np.full(self._ngeom * self._ngeom, math.inf)
+        self._measured_keys: NDArray[np.int64] | None = None
+        self._command_min = np.full(self._ngeom * self._ngeom, math.inf)
+        self._lag: tuple[NDArray[np.int64], NDArray[np.float64]] = (_NO_KEYS, _NO_FLOATS)
+        self._measured_above = math.inf
         self.min_distance_m = math.inf
         self.closest: tuple[str, str] | None = None
         #: Smallest ``d - d_min`` (lag offsets included) over the command's and the measured pairs, metres.
@@ -191,6 +194,35 @@ class CollisionLimit:
     def rows(self) -> int:
         """Constraint rows of the last :meth:`prepare`."""
         return int(self._gap.shape[0])
+
+    @property
+    def measured_minima(self) -> dict[int, float] | None:
+        """Per geom pair key, the distance at the measured joints (None: no measurement).
+
+        Where the measured arm is closer than the command (servos lag and cut corners), the difference is added
+        to that pair's margin, so that the arm itself, not only its command, keeps the margin.
+        """
+        keys = self._measured_keys
+        if keys is None:
+            return None
+        return {key: float(self._measured_min[key]) for key in keys.tolist()}
+
+    @measured_minima.setter
+    def measured_minima(self, minima: dict[int, float] | None) -> None:
+        if self._measured_keys is not None:
+            self._measured_min[self._measured_keys] = math.inf
+        if minima is None:
+            self._measured_keys = None
+            return
+        keys = np.fromiter(minima, dtype=np.int64, count=len(minima))
+        self._measured_min[keys] = np.fromiter(minima.values(), dtype=np.float64, count=len(minima))
+        self._measured_keys = keys
+
+    @property
+    def lag_offsets(self) -> dict[int, float]:
+        """Per geom pair key, the extra margin of the last :meth:`prepare` (the measured arm is closer), metres."""
+        keys, offsets = self._lag
+        return dict(zip(keys.tolist(), offsets.tolist(), strict=True))
 
     def _contacts(self, data: Any, collide: bool = True) -> tuple[NDArray[np.int64], NDArray[np.float64],
                                                                  NDArray[np.float64], NDArray[np.intp]]:
@@ -205,26 +237,18 @@ class CollisionLimit:
             return _NO_KEYS, _NO_FLOATS, _NO_FLOATS, _NO_INDEX
         contacts = data.contact
         dist = contacts.dist[:n]
-        idx = np.flatnonzero(dist < col.contact_distance_m)
+        idx = (dist < col.contact_distance_m).nonzero()[0]
         g = contacts.geom[idx]
-        dist = dist[idx]  # a copy: the next collide overwrites data.contact
         g1, g2 = g[:, 0], g[:, 1]
-        moving = col.geom_moving
-        return (np.minimum(g1, g2) * self._ngeom + np.maximum(g1, g2), dist,
-                np.where(moving[g1] & moving[g2], self.self_margin_m, self.margin_m), idx)
-
-    @staticmethod
-    def _pair_minima(keys: NDArray[np.int64], dist: NDArray[np.float64]) -> dict[int, float]:
-        out: dict[int, float] = {}
-        for key, d in zip(keys.tolist(), dist.tolist(), strict=True):
-            if d < out.get(key, math.inf):
-                out[key] = d
-        return out
+        # dist[idx] is a copy: the next collide overwrites data.contact.
+        return self._pair_key[g1, g2], dist[idx], self._pair_margin[g1, g2], idx
 
     def measure(self, data: Any) -> None:
         """Record the per-pair distances of the measured arm (``data`` holds the measured joints' kinematics)."""
         keys, dist, margins, _ = self._contacts(data)
-        self.measured_minima = self._pair_minima(keys, dist)
+        self.measured_minima = None
+        np.minimum.at(self._measured_min, keys, dist)  # per pair, its closest contact
+        self._measured_keys = keys
         self._measured_above = float((dist - margins).min()) if len(dist) else math.inf
 
     def prepare(self, data: Any, collide: bool = True) -> None:
@@ -237,21 +261,26 @@ class CollisionLimit:
         """
         col = self.collision
         keys, dist, margins, idx = self._contacts(data, collide)
-        measured = self.measured_minima
+        measured = self._measured_keys
         above = self._measured_above if measured is not None else math.inf
         self.min_distance_m, self.closest = col.contact_distance_m, None
-        self.lag_offsets = {}
+        self._lag = (_NO_KEYS, _NO_FLOATS)
         n = len(dist)
         if n == 0:
             self._G, self._gap = np.zeros((0, self._nv)), _NO_FLOATS
             self.clearance_above_margin_m = above
             return
-        if measured:
-            command = self._pair_minima(keys, dist)
-            self.lag_offsets = {key: min(d - measured[key], self.max_lag_offset_m)
-                                for key, d in command.items() if key in measured and measured[key] < d}
-        if self.lag_offsets:
-            margins = margins + np.array([self.lag_offsets.get(k, 0.0) for k in keys.tolist()])
+        if measured is not None and len(measured):
+            # Per pair: the command's closest contact against the measured arm's (inf where not measured).
+            np.minimum.at(self._command_min, keys, dist)
+            command = self._command_min[keys]
+            self._command_min[keys] = math.inf
+            meas = self._measured_min[keys]
+            closer = meas < command
+            if closer.any():
+                offsets = np.where(closer, np.minimum(command - meas, self.max_lag_offset_m), 0.0)
+                margins = margins + offsets
+                self._lag = (keys[closer], offsets[closer])
         gap = dist - margins
         contacts = data.contact
         geoms = contacts.geom[idx]
@@ -451,15 +480,21 @@ class CollisionAwareIK:
         self._target_wxyz_xyz = np.zeros(7)
         #: What evaluate() collided last: (qpos bytes, scene version, contact distances); None: nothing reusable.
         self._evaluated: tuple[bytes, int, NDArray[np.float64]] | None = None
+        self._loaded: tuple[bytes, int] = (b"", -1)  # joints and scene version _load ran the kinematics for
         self._cost_mode: str | None = None  # the tracking mode the frame task's costs are set for
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
         self._q[col.arm_qadr] = q_arm
         self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
-        if self._evaluated is not None and self._evaluated[0] != self._q.tobytes():
+        q_bytes = self._q.tobytes()
+        if self._evaluated is not None and self._evaluated[0] != q_bytes:
             self._evaluated = None  # another configuration: the contacts evaluate() left are not its
+        loaded = (q_bytes, col.version)  # object poses move static bodies: their kinematics count too
+        if loaded == self._loaded and q_bytes == self.configuration.data.qpos.tobytes():
+            return  # loaded last (by us, and nothing changed since): the kinematics are current
         self.configuration.update(self._q)
+        self._loaded = loaded
 
     def evaluate(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> tuple[CollisionModel, Any]:
         """Load and collide a configuration on the IK's own model; return the model and its data.
