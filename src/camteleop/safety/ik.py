@@ -164,12 +164,21 @@ class CollisionLimit:
         self.gain = float(gain)
         self.max_lag_offset_m = float(max_lag_offset_m)
         self.max_push_m = float(max_push_m)
-        self._nv = int(collision.model.nv)
-        #: Per body: translational and rotational Jacobian of its origin (rows 0-2, 3-5), filled on demand.
-        self._body_jac = np.zeros((int(collision.model.nbody), 6, self._nv))
-        self._body_jac_views = [(j[:3], j[3:]) for j in self._body_jac]  # mj_jacBody's outputs, per body
-        self._geom_moves = ~collision.body_static  # per geom: its body moves with the arm
-        self._jaw_dof = collision.jaw_dofadr
+        model = collision.model
+        self._nv = int(model.nv)
+        self._dof_joint = np.asarray(model.dof_jntid, dtype=np.intp)
+        hinge = int(collision._mujoco.mjtJoint.mjJNT_HINGE)
+        self._dof_hinge = (np.asarray(model.jnt_type)[self._dof_joint] == hinge)[:, None]
+        # Per geom, per dof: 1 where the dof moves the geom's body (one of its ancestors' or its own), jaw excluded.
+        moves = np.zeros((int(model.nbody), self._nv))
+        for dof, body in enumerate(np.asarray(model.dof_bodyid).tolist()):
+            for b in range(int(model.nbody)):
+                a = b
+                while a > 0 and a != body:
+                    a = int(model.body_parentid[a])
+                moves[b, dof] = float(a == body and body > 0)
+        moves[:, collision.jaw_dofadr] = 0.0  # the jaw is not an IK variable
+        self._geom_dof_moves = moves[collision.geom_body]
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
         self.push = True
@@ -284,47 +293,34 @@ class CollisionLimit:
         gap = dist - margins
         contacts = data.contact
         geoms = contacts.geom[idx]
-        normal = contacts.frame[idx, :3]
-        half = (0.5 * dist)[:, None] * normal
-        pos = contacts.pos[idx]
-        # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2 and p1, p2 the witness
-        # points on either side of the contact midpoint; the row bounds -d'(q) dq, so both sides in one pass:
-        # row = n . J1(p1) + (-n) . J2(p2).
-        both = self._rows(data, geoms.T.ravel(), np.concatenate((pos - half, pos + half)),
-                          np.concatenate((normal, -normal)))
-        G = both[:n] + both[n:]
-        G[:, self._jaw_dof] = 0.0  # the jaw is not an IK variable
+        G = self._rows(data, geoms, contacts.frame[idx, :3], contacts.pos[idx])
         self._G, self._gap = G, gap
         i_min = int(np.argmin(dist))
         self.min_distance_m = float(dist[i_min])
         self.closest = col.pair_name(int(geoms[i_min, 0]), int(geoms[i_min, 1]))
         self.clearance_above_margin_m = min(above, float(gap.min()))
 
-    def _rows(self, data: Any, geoms: NDArray[np.int32], points_world: NDArray[np.float64],
-              normals: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``n . J(p)`` per contact point ``p`` fixed to a geom's body (zero rows for static bodies).
+    def _rows(self, data: Any, geoms: NDArray[np.int32], normals: NDArray[np.float64],
+              points_world: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The rows ``-d'(q)`` of contacts between ``geoms[:, 0]`` and ``geoms[:, 1]`` (normals from the first).
 
-        One ``mj_jacBody`` per distinct body instead of one ``mj_jac`` per point: a point ``p`` on body ``b``
-        moves with ``v_b + w_b x (p - x_b)``, so ``n . J(p) = n . Jp_b + ((p - x_b) x n) . Jr_b``.
+        ``d'(q) = n . (J2(p2) - J1(p1))``, with ``p1``, ``p2`` the witness points on either side of the contact
+        point ``p``, both on its normal line. A hinge dof with world axis ``a`` through ``x`` moves a point ``p``
+        of a body below it with ``a x (p - x)``, so ``n . J(p) = (p x n) . a + n . (x x a)``: the same for every
+        point on the normal line (a slide dof: ``n . a``). One product with the dofs' Plücker coordinates
+        ``[a; x x a]`` gives ``n . J`` for both sides; a side counts where the dof moves its geom's body.
         """
-        col = self.collision
-        out = np.zeros((len(geoms), self._nv))
-        sel = np.flatnonzero(self._geom_moves[geoms])
-        if len(sel) == 0:
-            return out
-        bodies = col.geom_body[geoms[sel]]
-        jac, views = self._body_jac, self._body_jac_views
-        model, jac_body = col.model, self._mujoco.mj_jacBody
-        for b in set(bodies.tolist()):
-            jac_body(model, data, *views[b], b)
-        n = normals[sel]
-        r = points_world[sel] - data.xpos[bodies]
-        # [n, r x n] . [Jp; Jr] (np.cross costs more than the rest of the row build at these sizes).
-        coeff = np.empty((len(sel), 1, 6))
-        coeff[:, 0, :3] = n
-        coeff[:, 0, 3:] = r[:, _YZX] * n[:, _ZXY] - r[:, _ZXY] * n[:, _YZX]
-        out[sel] = (coeff @ jac[bodies])[:, 0]
-        return out
+        dof_joint = self._dof_joint
+        axis, anchor = data.xaxis[dof_joint], data.xanchor[dof_joint]
+        plucker = np.empty((6, self._nv))
+        plucker[:3] = np.where(self._dof_hinge, axis, 0.0).T
+        plucker[3:] = np.where(self._dof_hinge, anchor[:, _YZX] * axis[:, _ZXY] - anchor[:, _ZXY] * axis[:, _YZX],
+                               axis).T
+        coeff = np.empty((len(geoms), 6))
+        coeff[:, :3] = points_world[:, _YZX] * normals[:, _ZXY] - points_world[:, _ZXY] * normals[:, _YZX]
+        coeff[:, 3:] = normals
+        moves = self._geom_dof_moves
+        return np.asarray((coeff @ plucker) * (moves[geoms[:, 0]] - moves[geoms[:, 1]]))
 
     def inequalities(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The prepared rows as ``(G, h)`` with ``G dq <= h``."""
