@@ -327,6 +327,49 @@ def test_collision_rows_match_per_contact_mj_jac(ik: CollisionAwareIK) -> None:
     assert rows > 100
 
 
+def _reference_pair_minima(col: CollisionModel, data: object) -> tuple[dict[int, float], list[tuple[int, float]]]:
+    """Per geom pair (one key for both orders), its closest contact within the detection distance; and per
+    contact, its pair key and distance (the reference the lag offsets are compared with)."""
+    contacts, n, ngeom = data.contact, data.ncon, col.model.ngeom  # type: ignore[attr-defined]
+    minima: dict[int, float] = {}
+    rows = []
+    for i in range(n):
+        d = float(contacts.dist[i])
+        if d < col.contact_distance_m:
+            g1, g2 = int(contacts.geom[i][0]), int(contacts.geom[i][1])
+            key = min(g1, g2) * ngeom + max(g1, g2)
+            minima[key] = min(d, minima.get(key, math.inf))
+            rows.append((key, d))
+    return minima, rows
+
+
+def test_lag_offsets_match_the_per_pair_reference(ik: CollisionAwareIK) -> None:
+    """The measured arm's per-pair distances and the lag offsets (built with per-pair arrays) equal the reference:
+    per pair, the command's closest contact minus the measured arm's where the measured arm is closer, capped;
+    every contact of that pair gets the offset on its margin."""
+    rng = np.random.default_rng(12)
+    col, lim = ik.collision, ik.collision_limit
+    offsets = 0
+    for q in _near_obstacle_configs(ik, 40, seed=13):
+        q_meas = np.clip(q + rng.normal(0.0, 0.03, 6), ARM_LOWER_RAD, ARM_UPPER_RAD)
+        col.set_configuration(q_meas, 0.0, ik._measured_data)
+        lim.measure(ik._measured_data)
+        measured, _ = _reference_pair_minima(col, ik._measured_data)
+        assert lim.measured_minima == measured
+        ik._load(q, 0.0)
+        lim.prepare(ik.configuration.data)
+        command, rows = _reference_pair_minima(col, ik.configuration.data)
+        want = {key: min(d - measured[key], lim.max_lag_offset_m) for key, d in command.items()
+                if key in measured and measured[key] < d}
+        assert lim.lag_offsets == want
+        margins = [(lim.self_margin_m if col.pair_self.flat[key] else lim.margin_m) + want.get(key, 0.0)
+                   for key, _ in rows]
+        np.testing.assert_array_equal(lim._gap, [d - m for (_, d), m in zip(rows, margins, strict=True)])
+        offsets += len(want)
+    lim.measured_minima = None
+    assert offsets > 40
+
+
 def test_lean_qp_matches_mink_solve_ik(ik: CollisionAwareIK) -> None:
     """The QP the IK hands to DAQP directly gives mink.solve_ik's step for the same tasks and limits."""
     import mink
