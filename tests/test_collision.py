@@ -163,6 +163,24 @@ def test_is_valid_agrees_with_check_near_things_and_with_own_margins(self_margin
         assert 0.1 < np.mean(fast) < 0.9  # both kinds occur
 
 
+def test_is_valid_agrees_with_check_at_the_joint_limits(clean: CollisionChecker) -> None:
+    """One joint at a time just inside, at, and just outside its limit (the 1e-9 rad tolerance included), or not
+    finite: is_valid's unrolled limit test gives check's verdict."""
+    lower, upper = clean._lower, clean._upper
+    clear = [q for q in _random_q(np.random.default_rng(3), 200) if clean.check(q, 0.0).ok][:12]
+    assert len(clear) == 12
+    judged = 0
+    for q0 in clear:
+        for j in range(len(q0)):
+            for value in (lower[j] - 1e-6, lower[j] - 1e-9, lower[j], lower[j] + 1e-9, upper[j] - 1e-9, upper[j],
+                          upper[j] + 1e-9, upper[j] + 1e-6, math.nan, math.inf, -math.inf):
+                q = np.array(q0, dtype=np.float64)
+                q[j] = value
+                assert clean.is_valid(q, 0.0) == clean.check(q, 0.0).ok, (j, value)
+                judged += 1
+    assert judged == 12 * 6 * 11
+
+
 def test_bad_configurations_are_rejected_with_a_reason(clean: CollisionChecker) -> None:
     nan = clean.check([math.nan, 0, 0, 0, 0, 0], 0.0)
     assert not nan.ok and "non-finite" in nan.reason and math.isnan(nan.min_distance_m)

@@ -44,6 +44,7 @@ from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M,
 log = logging.getLogger(__name__)
 
 _ARM_SHAPE = (NUM_ARM_JOINTS,)
+_FLOAT64 = np.dtype(np.float64)  # numpy's own descriptor: ``a.dtype is _FLOAT64`` for native float64 arrays
 #: Smallest MuJoCo margin of the checker's lean model (it needs a positive one); closer contacts are judged exactly.
 _MIN_CONTACT_M = 1e-4
 
@@ -313,6 +314,11 @@ class CollisionChecker:
         self._lower_tol, self._upper_tol = self._lower - 1e-9, self._upper + 1e-9
         # Python floats: six comparisons in Python cost less than the numpy calls for a (6,) array.
         self._lower_list, self._upper_list = self._lower_tol.tolist(), self._upper_tol.tolist()
+        # The same per joint, interleaved (lower, upper, lower, upper, ...) for is_valid's chained comparisons.
+        self._limits_flat = tuple(x for pair in zip(self._lower_list, self._upper_list, strict=True) for x in pair)
+        if len(self._limits_flat) != 12:
+            raise InvalidInputError(f"the collision checker supports {NUM_ARM_JOINTS} arm joints, got "
+                                    f"{len(self._lower_list)}")
         self._model = self.collision.model
         self._fast_model = self._fast.model
         self._fast_qpos_arm = self._fast_data.qpos[self._fast._arm_q]  # a view when the arm joints are contiguous
@@ -379,19 +385,20 @@ class CollisionChecker:
 
         The same verdict as :meth:`check`'s ``ok``, from the lean model whose contacts start at the margins.
         """
-        q = (q_arm_rad if type(q_arm_rad) is np.ndarray and q_arm_rad.shape == _ARM_SHAPE
-             and q_arm_rad.dtype == np.float64 else arm_vector(q_arm_rad))
-        v = q.tolist()
-        # False for NaN too (comparisons with NaN are False).
-        if not (all(map(operator.le, self._lower_list, v)) and all(map(operator.le, v, self._upper_list))
-                and math.isfinite(jaw_open_fraction)):
+        q = (q_arm_rad if type(q_arm_rad) is np.ndarray and q_arm_rad.dtype is _FLOAT64
+             and q_arm_rad.shape == _ARM_SHAPE else arm_vector(q_arm_rad))
+        q0, q1, q2, q3, q4, q5 = q.tolist()
+        lo0, hi0, lo1, hi1, lo2, hi2, lo3, hi3, lo4, hi4, lo5, hi5 = self._limits_flat
+        # False for NaN too (comparisons with NaN are False); unrolled: the planner calls this thousands of times.
+        if not (lo0 <= q0 <= hi0 and lo1 <= q1 <= hi1 and lo2 <= q2 <= hi2 and lo3 <= q3 <= hi3
+                and lo4 <= q4 <= hi4 and lo5 <= q5 <= hi5 and math.isfinite(jaw_open_fraction)):
             return False
         self.checks += 1
         d = self._fast_data
         if self._fast_qpos_arm is None:
             d.qpos[self._fast.arm_qadr] = q
         else:
-            np.copyto(self._fast_qpos_arm, q)
+            self._fast_qpos_arm[:] = q
         if jaw_open_fraction != self._fast_jaw:
             d.qpos[self._fast.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
             self._fast_jaw = jaw_open_fraction
