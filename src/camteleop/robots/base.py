@@ -102,7 +102,7 @@ def _joint_vector(value: ArrayLike, name: str) -> NDArray[np.float64]:
     if q.shape != (NUM_ARM_JOINTS,):
         raise InvalidInputError(f"{name} must hold {NUM_ARM_JOINTS} joint values {ARM_JOINT_NAMES}, "
                                 f"got {q.size}")
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():  # the method: np.all's dispatch costs more than the test (3 calls per tick)
         raise InvalidInputError(f"{name} must be finite, got {q.tolist()}")
     q.setflags(write=False)
     return q

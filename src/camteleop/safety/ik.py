@@ -668,10 +668,13 @@ class CollisionAwareIK:
             log.debug("IK: no feasible step (closest %s at %.4f m)", lim.closest, lim.min_distance_m)
             zero = np.zeros(NUM_ARM_JOINTS)
             return IKStep(q.copy(), zero, lim.min_distance_m, lim.closest, lim.rows, False, relaxed)
-        # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly.
-        dq_arm = dq[col.arm_dofadr].clip(*self._speed_limit.bounds(self.dt_s))
+        # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly
+        # (np.minimum(np.maximum()) is what clip computes, without its Python-level dispatch).
+        lo, hi = self._speed_limit.bounds(self.dt_s)
+        dq_arm = np.minimum(np.maximum(dq[col.arm_dofadr], lo), hi)
         if not relaxed:
-            dq_arm = dq_arm.clip(*self.accel_limit.bounds(self.dt_s))
+            lo, hi = self.accel_limit.bounds(self.dt_s)
+            dq_arm = np.minimum(np.maximum(dq_arm, lo), hi)
         return IKStep(q + dq_arm, dq_arm, lim.min_distance_m, lim.closest, lim.rows, True, relaxed)
 
     def solve(self, body_T_target: Pose, q_init_rad: ArrayLike, jaw_open_fraction: float = 0.0,
