@@ -53,8 +53,11 @@ TRACKING_MODES = ("position", "position_roll", "full")
 _NO_KEYS = np.zeros(0, np.int64)
 _NO_FLOATS = np.zeros(0)
 _NO_INDEX = np.zeros(0, np.intp)
+_NO_GEOMS = np.zeros((0, 2), np.int32)
 _YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[YZX] * b[ZXY] - a[ZXY] * b[YZX]
-for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX):
+#: Row ``3 i + j``: ``e_i x e_j`` (Levi-Civita), so that ``(p x n) . a = vec(p n^T) . (_LEVI_CIVITA @ a)``.
+_LEVI_CIVITA = np.array([np.cross(np.eye(3)[i], np.eye(3)[j]) for i in range(3) for j in range(3)])
+for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX, _NO_GEOMS):
     _empty.setflags(write=False)
 
 
@@ -178,7 +181,11 @@ class CollisionLimit:
                     a = int(model.body_parentid[a])
                 moves[b, dof] = float(a == body and body > 0)
         moves[:, collision.jaw_dofadr] = 0.0  # the jaw is not an IK variable
-        self._geom_dof_moves = moves[collision.geom_body]
+        geom_moves = moves[collision.geom_body]
+        #: Per geom pair, per dof: +1 / -1 where the dof moves only the first / second geom's body.
+        self._pair_dof_moves = geom_moves[:, None, :] - geom_moves[None, :, :]
+        self._all_hinge = bool(self._dof_hinge.all())
+        self._geoms = _NO_GEOMS
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
         self.push = True
@@ -238,16 +245,18 @@ class CollisionLimit:
         """Collide ``data``; return the contacts within the detection distance.
 
         Returns:
-            Pair keys, distances, margins, and the contacts' indices in ``data.contact``.
+            Pair keys, distances, margins, and the contacts' indices in ``data.contact`` (their geoms are left in
+            ``self._geoms``).
         """
         col = self.collision
         n = col.collide(data) if collide else int(data.ncon)
         if n == 0:
+            self._geoms = _NO_GEOMS
             return _NO_KEYS, _NO_FLOATS, _NO_FLOATS, _NO_INDEX
         contacts = data.contact
         dist = contacts.dist[:n]
         idx = (dist < col.contact_distance_m).nonzero()[0]
-        g = contacts.geom[idx]
+        self._geoms = g = contacts.geom[idx]
         g1, g2 = g[:, 0], g[:, 1]
         # dist[idx] is a copy: the next collide overwrites data.contact.
         return self._pair_key[g1, g2], dist[idx], self._pair_margin[g1, g2], idx
@@ -292,7 +301,7 @@ class CollisionLimit:
                 self._lag = (keys[closer], offsets[closer])
         gap = dist - margins
         contacts = data.contact
-        geoms = contacts.geom[idx]
+        geoms = self._geoms
         G = self._rows(data, geoms, contacts.frame[idx, :3], contacts.pos[idx])
         self._G, self._gap = G, gap
         i_min = int(np.argmin(dist))
@@ -312,15 +321,18 @@ class CollisionLimit:
         """
         dof_joint = self._dof_joint
         axis, anchor = data.xaxis[dof_joint], data.xanchor[dof_joint]
-        plucker = np.empty((6, self._nv))
-        plucker[:3] = np.where(self._dof_hinge, axis, 0.0).T
-        plucker[3:] = np.where(self._dof_hinge, anchor[:, _YZX] * axis[:, _ZXY] - anchor[:, _ZXY] * axis[:, _YZX],
-                               axis).T
-        coeff = np.empty((len(geoms), 6))
-        coeff[:, :3] = points_world[:, _YZX] * normals[:, _ZXY] - points_world[:, _ZXY] * normals[:, _YZX]
-        coeff[:, 3:] = normals
-        moves = self._geom_dof_moves
-        return np.asarray((coeff @ plucker) * (moves[geoms[:, 0]] - moves[geoms[:, 1]]))
+        moment = anchor[:, _YZX] * axis[:, _ZXY] - anchor[:, _ZXY] * axis[:, _YZX]
+        plucker = np.empty((12, self._nv))
+        if self._all_hinge:
+            plucker[:9] = _LEVI_CIVITA @ axis.T  # (p x n) . a = sum_ij p_i n_j (e_i x e_j) . a
+            plucker[9:] = moment.T
+        else:
+            plucker[:9] = _LEVI_CIVITA @ np.where(self._dof_hinge, axis, 0.0).T
+            plucker[9:] = np.where(self._dof_hinge, moment, axis).T
+        coeff = np.empty((len(geoms), 12))
+        np.multiply(points_world[:, :, None], normals[:, None, :], out=coeff[:, :9].reshape(-1, 3, 3))
+        coeff[:, 9:] = normals
+        return np.asarray((coeff @ plucker) * self._pair_dof_moves[geoms[:, 0], geoms[:, 1]])
 
     def inequalities(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The prepared rows as ``(G, h)`` with ``G dq <= h``."""
