@@ -86,12 +86,12 @@ STOW_Q_RAD: tuple[float, ...] = (0.0, -3.14, 3.06, 0.0, 0.0, 0.0)
 
 def jaw_angle_from_fraction(open_fraction: float) -> float:
     """Jaw angle (rad) for an open fraction in [0, 1] (0 closed, 1 fully open at -1.5708 rad)."""
-    return float(np.clip(open_fraction, 0.0, 1.0)) * JAW_OPEN_RAD
+    return min(max(float(open_fraction), 0.0), 1.0) * JAW_OPEN_RAD  # np.clip's dispatch costs more on a scalar
 
 
 def fraction_from_jaw_angle(jaw_rad: float) -> float:
     """Open fraction in [0, 1] for a jaw angle (rad), clipped to the jaw's range."""
-    return float(np.clip(jaw_rad / JAW_OPEN_RAD, 0.0, 1.0))
+    return min(max(float(jaw_rad) / JAW_OPEN_RAD, 0.0), 1.0)  # NaN stays NaN, as with np.clip
 
 
 def _joint_vector(value: ArrayLike, name: str) -> NDArray[np.float64]:
