@@ -48,6 +48,9 @@ _FLOAT64 = np.dtype(np.float64)  # numpy's own descriptor: ``a.dtype is _FLOAT64
 #: Smallest MuJoCo margin of the checker's lean model (it needs a positive one); closer contacts are judged exactly.
 _MIN_CONTACT_M = 1e-4
 
+#: World minus body frame origin (an array: subtracting a tuple converts it on every call).
+_BODY_IN_WORLD = np.array((0.0, 0.0, BODY_HEIGHT_M))
+_BODY_IN_WORLD.setflags(write=False)
 _MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
 _MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
 _STATIC_MASK = sum(COLLISION_BITS.values()) & ~_MOVING_MASK
@@ -250,7 +253,7 @@ class CollisionModel:
         """``body_T_hand`` as (rotation 3x3, position) copies, without building a :class:`Pose`."""
         d = self.data if data is None else data
         return (d.site_xmat[self.hand_site].reshape(3, 3).copy(),
-                d.site_xpos[self.hand_site] - (0.0, 0.0, BODY_HEIGHT_M))
+                d.site_xpos[self.hand_site] - _BODY_IN_WORLD)
 
     def pair_name(self, geom1: int, geom2: int) -> tuple[str, str]:
         """Geom names of a contact, proxies reported as their capsule."""

@@ -54,7 +54,6 @@ _NO_KEYS = np.zeros(0, np.int64)
 _NO_FLOATS = np.zeros(0)
 _NO_INDEX = np.zeros(0, np.intp)
 _NO_GEOMS = np.zeros((0, 2), np.int32)
-_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[YZX] * b[ZXY] - a[ZXY] * b[YZX]
 #: Row ``3 i + j``: ``e_i x e_j`` (Levi-Civita), so that ``(p x n) . a = vec(p n^T) . (_LEVI_CIVITA @ a)``.
 _LEVI_CIVITA = np.array([np.cross(np.eye(3)[i], np.eye(3)[j]) for i in range(3) for j in range(3)])
 for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX, _NO_GEOMS):
@@ -169,9 +168,12 @@ class CollisionLimit:
         self.max_push_m = float(max_push_m)
         model = collision.model
         self._nv = int(model.nv)
-        self._dof_joint = np.asarray(model.dof_jntid, dtype=np.intp)
+        dof_joint = np.asarray(model.dof_jntid, dtype=np.intp)
         hinge = int(collision._mujoco.mjtJoint.mjJNT_HINGE)
-        self._dof_hinge = (np.asarray(model.jnt_type)[self._dof_joint] == hinge)[:, None]
+        self._dof_hinge = (np.asarray(model.jnt_type)[dof_joint] == hinge)[:, None]
+        #: The joint of each dof, or None where they are the joints in order (no indexing needed).
+        self._dof_joint: NDArray[np.intp] | None = (
+            None if np.array_equal(dof_joint, np.arange(model.njnt)) else dof_joint)
         # Per geom, per dof: 1 where the dof moves the geom's body (one of its ancestors' or its own), jaw excluded.
         moves = np.zeros((int(model.nbody), self._nv))
         for dof, body in enumerate(np.asarray(model.dof_bodyid).tolist()):
@@ -320,8 +322,11 @@ class CollisionLimit:
         ``[a; x x a]`` gives ``n . J`` for both sides; a side counts where the dof moves its geom's body.
         """
         dof_joint = self._dof_joint
-        axis, anchor = data.xaxis[dof_joint], data.xanchor[dof_joint]
-        moment = anchor[:, _YZX] * axis[:, _ZXY] - anchor[:, _ZXY] * axis[:, _YZX]
+        if dof_joint is None:  # one dof per joint, in order
+            axis, anchor = data.xaxis, data.xanchor
+        else:
+            axis, anchor = data.xaxis[dof_joint], data.xanchor[dof_joint]
+        moment = (anchor[:, :, None] * axis[:, None, :]).reshape(-1, 9) @ _LEVI_CIVITA  # x x a, per dof
         plucker = np.empty((12, self._nv))
         if self._all_hinge:
             plucker[:9] = _LEVI_CIVITA @ axis.T  # (p x n) . a = sum_ij p_i n_j (e_i x e_j) . a
