@@ -488,6 +488,13 @@ class CollisionAwareIK:
         self._box_upper = np.asarray(model.jnt_range[limited, 1], dtype=np.float64)
         nv = int(model.nv)
         self._free_lb, self._free_ub = np.full(nv, -_QP_INF), np.full(nv, _QP_INF)
+        self._box_all = bool(np.array_equal(self._box_qadr, np.arange(nv))
+                             and np.array_equal(self._box_dof, self._box_qadr))
+        arm = np.asarray(self.collision.arm_dofadr)
+        first = int(arm[0])  # a slice where the arm's dofs are contiguous (cheaper than an index array)
+        self._arm_dofs: Any = (slice(first, first + len(arm)) if np.array_equal(arm, np.arange(first, first + len(arm)))
+                               else arm)
+        self._no_lower = np.full(64, -_QP_INF)  # the collision rows' lower bounds (grown on demand)
         self._no_rows = np.zeros((0, nv))
         self._senses = [np.zeros(nv, dtype=np.intc)]  # by constraint count, grown on demand
         self._target_wxyz_xyz = np.zeros(7)
@@ -498,7 +505,7 @@ class CollisionAwareIK:
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
-        self._q[col.arm_qadr] = q_arm
+        self._q[col._arm_q] = q_arm
         self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
         q_bytes = self._q.tobytes()
         if self._evaluated is not None and self._evaluated[0] != q_bytes:
@@ -579,11 +586,15 @@ class CollisionAwareIK:
 
     def _box(self, dt: float, accel: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Lower and upper displacement bounds per dof: the position, speed and (optionally) acceleration boxes."""
-        lb, ub = self._free_lb.copy(), self._free_ub.copy()
-        q = self.configuration.data.qpos[self._box_qadr]
-        lb[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_lower - q)
-        ub[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_upper - q)
-        arm = self.collision.arm_dofadr
+        if self._box_all:  # every dof limited, in order: the box is the position limit itself
+            q = self.configuration.data.qpos
+            lb, ub = POSITION_LIMIT_GAIN * (self._box_lower - q), POSITION_LIMIT_GAIN * (self._box_upper - q)
+        else:
+            lb, ub = self._free_lb.copy(), self._free_ub.copy()
+            q = self.configuration.data.qpos[self._box_qadr]
+            lb[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_lower - q)
+            ub[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_upper - q)
+        arm = self._arm_dofs
         lo, hi = self._speed_limit.bounds(dt)
         if accel:
             lo_a, hi_a = self.accel_limit.bounds(dt)
@@ -603,7 +614,9 @@ class CollisionAwareIK:
         lb, ub = self._box(dt, accel)
         if collisions and self.collision_limit.rows:
             A, h = self.collision_limit.inequalities()
-            upper, lower = np.concatenate((ub, h)), np.concatenate((lb, np.full(len(h), -_QP_INF)))
+            if len(h) > len(self._no_lower):
+                self._no_lower = np.full(2 * len(h), -_QP_INF)
+            upper, lower = np.concatenate((ub, h)), np.concatenate((lb, self._no_lower[:len(h)]))
         else:
             A, upper, lower = self._no_rows, ub, lb
         senses = self._senses
