@@ -409,9 +409,14 @@ class CollisionChecker:
         self._mj_kinematics(model, d)
         self._mj_collision(model, d)
         n = d.ncon
+        if n == 0:
+            return True
         # Every contact of the lean model is within its margin or at it (MuJoCo reports dist <= margin): judge
-        # the few there are exactly, like check() does.
-        return n == 0 or float(self._slack(d.contact, n).min()) >= 0.0
+        # the few there are exactly, like check() does (dist >= margin is dist - margin >= 0 in floating point;
+        # the ufunc's reduce propagates NaN as .min() does, without its Python wrapper).
+        if self.self_margin_m == self.margin_m:
+            return bool(np.minimum.reduce(d.contact.dist[:n]) >= self.margin_m)
+        return bool(np.minimum.reduce(self._slack(d.contact, n)) >= 0.0)
 
     def can_judge(self, collision: CollisionModel) -> bool:
         """Whether :meth:`check` may judge the contacts of ``collision`` instead of colliding its own model.
