@@ -44,11 +44,15 @@ from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M,
 log = logging.getLogger(__name__)
 
 _ARM_SHAPE = (NUM_ARM_JOINTS,)
+_FLOAT64 = np.dtype(np.float64)  # numpy's own descriptor: ``a.dtype is _FLOAT64`` for native float64 arrays
 #: Smallest MuJoCo margin of the checker's lean model (it needs a positive one); closer contacts are judged exactly.
 _MIN_CONTACT_M = 1e-4
 #: A pair already inside its margin may get this much closer in a move that backs away (numerical noise), metres.
 BACK_AWAY_TOL_M = 1e-6
 
+#: World minus body frame origin (an array: subtracting a tuple converts it on every call).
+_BODY_IN_WORLD = np.array((0.0, 0.0, BODY_HEIGHT_M))
+_BODY_IN_WORLD.setflags(write=False)
 _MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
 _MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
 _STATIC_MASK = sum(COLLISION_BITS.values()) & ~_MOVING_MASK
@@ -123,6 +127,12 @@ class CollisionModel:
         self._excluded: frozenset[str] = frozenset()
         #: Counts changes of the scene (object poses, allowed contacts): contacts computed before are stale.
         self.version = 0
+        self._scene_state: tuple[int, tuple[frozenset[str], bytes]] | None = None  # (version, scene_state())
+        g = np.arange(m.ngeom)
+        #: Per geom pair ``[g1, g2]``: one key for both orders, ``min(g1, g2) * ngeom + max(g1, g2)``.
+        self.pair_key = np.minimum.outer(g, g) * int(m.ngeom) + np.maximum.outer(g, g)
+        #: Per geom pair: both geoms move with the arm (a self-collision pair).
+        self.pair_self = np.logical_and.outer(self.geom_moving, self.geom_moving)
         self.set_configuration(np.zeros(NUM_ARM_JOINTS), 0.0)
 
     def _compile(self, mujoco: Any, proxies: bool) -> Any:
@@ -202,8 +212,13 @@ class CollisionModel:
 
     def scene_state(self) -> tuple[frozenset[str], bytes]:
         """What can change in the scene: the excluded objects and the objects' poses (to compare two models)."""
+        cached = self._scene_state
+        if cached is not None and cached[0] == self.version:  # both setters below count the version
+            return cached[1]
         bodies = list(self._object_body.values())
-        return self._excluded, self.model.body_pos[bodies].tobytes() + self.model.body_quat[bodies].tobytes()
+        state = self._excluded, self.model.body_pos[bodies].tobytes() + self.model.body_quat[bodies].tobytes()
+        self._scene_state = (self.version, state)
+        return state
 
     def set_excluded_objects(self, names: Iterable[str]) -> None:
         """Let the arm touch these objects (their contacts are switched off); all others are obstacles."""
@@ -240,7 +255,7 @@ class CollisionModel:
         """``body_T_hand`` as (rotation 3x3, position) copies, without building a :class:`Pose`."""
         d = self.data if data is None else data
         return (d.site_xmat[self.hand_site].reshape(3, 3).copy(),
-                d.site_xpos[self.hand_site] - (0.0, 0.0, BODY_HEIGHT_M))
+                d.site_xpos[self.hand_site] - _BODY_IN_WORLD)
 
     def pair_name(self, geom1: int, geom2: int) -> tuple[str, str]:
         """Geom names of a contact, proxies reported as their capsule."""
@@ -307,6 +322,11 @@ class CollisionChecker:
         self._lower_tol, self._upper_tol = self._lower - 1e-9, self._upper + 1e-9
         # Python floats: six comparisons in Python cost less than the numpy calls for a (6,) array.
         self._lower_list, self._upper_list = self._lower_tol.tolist(), self._upper_tol.tolist()
+        # The same per joint, interleaved (lower, upper, lower, upper, ...) for is_valid's chained comparisons.
+        self._limits_flat = tuple(x for pair in zip(self._lower_list, self._upper_list, strict=True) for x in pair)
+        if len(self._limits_flat) != 12:
+            raise InvalidInputError(f"the collision checker supports {NUM_ARM_JOINTS} arm joints, got "
+                                    f"{len(self._lower_list)}")
         self._model = self.collision.model
         self._fast_model = self._fast.model
         self._fast_qpos_arm = self._fast_data.qpos[self._fast._arm_q]  # a view when the arm joints are contiguous
@@ -373,19 +393,20 @@ class CollisionChecker:
 
         The same verdict as :meth:`check`'s ``ok``, from the lean model whose contacts start at the margins.
         """
-        q = (q_arm_rad if type(q_arm_rad) is np.ndarray and q_arm_rad.shape == _ARM_SHAPE
-             and q_arm_rad.dtype == np.float64 else arm_vector(q_arm_rad))
-        v = q.tolist()
-        # False for NaN too (comparisons with NaN are False).
-        if not (all(map(operator.le, self._lower_list, v)) and all(map(operator.le, v, self._upper_list))
-                and math.isfinite(jaw_open_fraction)):
+        q = (q_arm_rad if type(q_arm_rad) is np.ndarray and q_arm_rad.dtype is _FLOAT64
+             and q_arm_rad.shape == _ARM_SHAPE else arm_vector(q_arm_rad))
+        q0, q1, q2, q3, q4, q5 = q.tolist()
+        lo0, hi0, lo1, hi1, lo2, hi2, lo3, hi3, lo4, hi4, lo5, hi5 = self._limits_flat
+        # False for NaN too (comparisons with NaN are False); unrolled: the planner calls this thousands of times.
+        if not (lo0 <= q0 <= hi0 and lo1 <= q1 <= hi1 and lo2 <= q2 <= hi2 and lo3 <= q3 <= hi3
+                and lo4 <= q4 <= hi4 and lo5 <= q5 <= hi5 and math.isfinite(jaw_open_fraction)):
             return False
         self.checks += 1
         d = self._fast_data
         if self._fast_qpos_arm is None:
             d.qpos[self._fast.arm_qadr] = q
         else:
-            np.copyto(self._fast_qpos_arm, q)
+            self._fast_qpos_arm[:] = q
         if jaw_open_fraction != self._fast_jaw:
             d.qpos[self._fast.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
             self._fast_jaw = jaw_open_fraction
@@ -393,9 +414,14 @@ class CollisionChecker:
         self._mj_kinematics(model, d)
         self._mj_collision(model, d)
         n = d.ncon
+        if n == 0:
+            return True
         # Every contact of the lean model is within its margin or at it (MuJoCo reports dist <= margin): judge
-        # the few there are exactly, like check() does.
-        return n == 0 or float(self._slack(d.contact, n).min()) >= 0.0
+        # the few there are exactly, like check() does (dist >= margin is dist - margin >= 0 in floating point;
+        # the ufunc's reduce propagates NaN as .min() does, without its Python wrapper).
+        if self.self_margin_m == self.margin_m:
+            return bool(np.minimum.reduce(d.contact.dist[:n]) >= self.margin_m)
+        return bool(np.minimum.reduce(self._slack(d.contact, n)) >= 0.0)
 
     def can_judge(self, collision: CollisionModel) -> bool:
         """Whether :meth:`check` may judge the contacts of ``collision`` instead of colliding its own model.

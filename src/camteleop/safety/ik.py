@@ -53,8 +53,10 @@ TRACKING_MODES = ("position", "position_roll", "full")
 _NO_KEYS = np.zeros(0, np.int64)
 _NO_FLOATS = np.zeros(0)
 _NO_INDEX = np.zeros(0, np.intp)
-_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # a x b = a[YZX] * b[ZXY] - a[ZXY] * b[YZX]
-for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX):
+_NO_GEOMS = np.zeros((0, 2), np.int32)
+#: Row ``3 i + j``: ``e_i x e_j`` (Levi-Civita), so that ``(p x n) . a = vec(p n^T) . (_LEVI_CIVITA @ a)``.
+_LEVI_CIVITA = np.array([np.cross(np.eye(3)[i], np.eye(3)[j]) for i in range(3) for j in range(3)])
+for _empty in (_NO_KEYS, _NO_FLOATS, _NO_INDEX, _NO_GEOMS):
     _empty.setflags(write=False)
 
 
@@ -164,22 +166,41 @@ class CollisionLimit:
         self.gain = float(gain)
         self.max_lag_offset_m = float(max_lag_offset_m)
         self.max_push_m = float(max_push_m)
-        self._nv = int(collision.model.nv)
-        #: Per body: translational and rotational Jacobian of its origin (rows 0-2, 3-5), filled on demand.
-        self._body_jac = np.zeros((int(collision.model.nbody), 6, self._nv))
-        self._body_jac_views = [(j[:3], j[3:]) for j in self._body_jac]  # mj_jacBody's outputs, per body
-        self._geom_moves = ~collision.body_static  # per geom: its body moves with the arm
-        self._jaw_dof = collision.jaw_dofadr
+        model = collision.model
+        self._nv = int(model.nv)
+        dof_joint = np.asarray(model.dof_jntid, dtype=np.intp)
+        hinge = int(collision._mujoco.mjtJoint.mjJNT_HINGE)
+        self._dof_hinge = (np.asarray(model.jnt_type)[dof_joint] == hinge)[:, None]
+        #: The joint of each dof, or None where they are the joints in order (no indexing needed).
+        self._dof_joint: NDArray[np.intp] | None = (
+            None if np.array_equal(dof_joint, np.arange(model.njnt)) else dof_joint)
+        # Per geom, per dof: 1 where the dof moves the geom's body (one of its ancestors' or its own), jaw excluded.
+        moves = np.zeros((int(model.nbody), self._nv))
+        for dof, body in enumerate(np.asarray(model.dof_bodyid).tolist()):
+            for b in range(int(model.nbody)):
+                a = b
+                while a > 0 and a != body:
+                    a = int(model.body_parentid[a])
+                moves[b, dof] = float(a == body and body > 0)
+        moves[:, collision.jaw_dofadr] = 0.0  # the jaw is not an IK variable
+        geom_moves = moves[collision.geom_body]
+        #: Per geom pair, per dof: +1 / -1 where the dof moves only the first / second geom's body.
+        self._pair_dof_moves = geom_moves[:, None, :] - geom_moves[None, :, :]
+        self._all_hinge = bool(self._dof_hinge.all())
+        self._geoms = _NO_GEOMS
         self._mujoco = collision._mujoco
         #: Whether pairs inside their margin must move apart (True), or merely not get closer (False).
         self.push = True
-        #: Per geom pair, the distance at the measured joints (None: no measurement). Where the measured arm
-        #: is closer than the command (servos lag and cut corners), the difference is added to that pair's
-        #: margin, so that the arm itself, not only its command, keeps the margin.
-        self.measured_minima: dict[int, float] | None = None
-        self.lag_offsets: dict[int, float] = {}
-        self._measured_above = math.inf
         self._ngeom = int(collision.model.ngeom)
+        self._pair_key = collision.pair_key
+        self._pair_margin = np.where(collision.pair_self, self.self_margin_m, self.margin_m)
+        # Per pair key: the smallest distance at the measured joints (inf: none within the detection distance),
+        # the keys measured (None: no measurement), and a scratch array for the command's minima.
+        self._measured_min = np.full(self._ngeom * self._ngeom, math.inf)
+        self._measured_keys: NDArray[np.int64] | None = None
+        self._command_min = np.full(self._ngeom * self._ngeom, math.inf)
+        self._lag: tuple[NDArray[np.int64], NDArray[np.float64]] = (_NO_KEYS, _NO_FLOATS)
+        self._measured_above = math.inf
         self.min_distance_m = math.inf
         self.closest: tuple[str, str] | None = None
         #: Smallest ``d - d_min`` (lag offsets included) over the command's and the measured pairs, metres.
@@ -192,39 +213,62 @@ class CollisionLimit:
         """Constraint rows of the last :meth:`prepare`."""
         return int(self._gap.shape[0])
 
+    @property
+    def measured_minima(self) -> dict[int, float] | None:
+        """Per geom pair key, the distance at the measured joints (None: no measurement).
+
+        Where the measured arm is closer than the command (servos lag and cut corners), the difference is added
+        to that pair's margin, so that the arm itself, not only its command, keeps the margin.
+        """
+        keys = self._measured_keys
+        if keys is None:
+            return None
+        return {key: float(self._measured_min[key]) for key in keys.tolist()}
+
+    @measured_minima.setter
+    def measured_minima(self, minima: dict[int, float] | None) -> None:
+        if self._measured_keys is not None:
+            self._measured_min[self._measured_keys] = math.inf
+        if minima is None:
+            self._measured_keys = None
+            return
+        keys = np.fromiter(minima, dtype=np.int64, count=len(minima))
+        self._measured_min[keys] = np.fromiter(minima.values(), dtype=np.float64, count=len(minima))
+        self._measured_keys = keys
+
+    @property
+    def lag_offsets(self) -> dict[int, float]:
+        """Per geom pair key, the extra margin of the last :meth:`prepare` (the measured arm is closer), metres."""
+        keys, offsets = self._lag
+        return dict(zip(keys.tolist(), offsets.tolist(), strict=True))
+
     def _contacts(self, data: Any, collide: bool = True) -> tuple[NDArray[np.int64], NDArray[np.float64],
                                                                  NDArray[np.float64], NDArray[np.intp]]:
         """Collide ``data``; return the contacts within the detection distance.
 
         Returns:
-            Pair keys, distances, margins, and the contacts' indices in ``data.contact``.
+            Pair keys, distances, margins, and the contacts' indices in ``data.contact`` (their geoms are left in
+            ``self._geoms``).
         """
         col = self.collision
         n = col.collide(data) if collide else int(data.ncon)
         if n == 0:
+            self._geoms = _NO_GEOMS
             return _NO_KEYS, _NO_FLOATS, _NO_FLOATS, _NO_INDEX
         contacts = data.contact
         dist = contacts.dist[:n]
-        idx = np.flatnonzero(dist < col.contact_distance_m)
-        g = contacts.geom[idx]
-        dist = dist[idx]  # a copy: the next collide overwrites data.contact
+        idx = (dist < col.contact_distance_m).nonzero()[0]
+        self._geoms = g = contacts.geom[idx]
         g1, g2 = g[:, 0], g[:, 1]
-        moving = col.geom_moving
-        return (np.minimum(g1, g2) * self._ngeom + np.maximum(g1, g2), dist,
-                np.where(moving[g1] & moving[g2], self.self_margin_m, self.margin_m), idx)
-
-    @staticmethod
-    def _pair_minima(keys: NDArray[np.int64], dist: NDArray[np.float64]) -> dict[int, float]:
-        out: dict[int, float] = {}
-        for key, d in zip(keys.tolist(), dist.tolist(), strict=True):
-            if d < out.get(key, math.inf):
-                out[key] = d
-        return out
+        # dist[idx] is a copy: the next collide overwrites data.contact.
+        return self._pair_key[g1, g2], dist[idx], self._pair_margin[g1, g2], idx
 
     def measure(self, data: Any) -> None:
         """Record the per-pair distances of the measured arm (``data`` holds the measured joints' kinematics)."""
         keys, dist, margins, _ = self._contacts(data)
-        self.measured_minima = self._pair_minima(keys, dist)
+        self.measured_minima = None
+        np.minimum.at(self._measured_min, keys, dist)  # per pair, its closest contact
+        self._measured_keys = keys
         self._measured_above = float((dist - margins).min()) if len(dist) else math.inf
 
     def prepare(self, data: Any, collide: bool = True) -> None:
@@ -237,65 +281,63 @@ class CollisionLimit:
         """
         col = self.collision
         keys, dist, margins, idx = self._contacts(data, collide)
-        measured = self.measured_minima
+        measured = self._measured_keys
         above = self._measured_above if measured is not None else math.inf
         self.min_distance_m, self.closest = col.contact_distance_m, None
-        self.lag_offsets = {}
+        self._lag = (_NO_KEYS, _NO_FLOATS)
         n = len(dist)
         if n == 0:
             self._G, self._gap = np.zeros((0, self._nv)), _NO_FLOATS
             self.clearance_above_margin_m = above
             return
-        if measured:
-            command = self._pair_minima(keys, dist)
-            self.lag_offsets = {key: min(d - measured[key], self.max_lag_offset_m)
-                                for key, d in command.items() if key in measured and measured[key] < d}
-        if self.lag_offsets:
-            margins = margins + np.array([self.lag_offsets.get(k, 0.0) for k in keys.tolist()])
+        if measured is not None and len(measured):
+            # Per pair: the command's closest contact against the measured arm's (inf where not measured).
+            np.minimum.at(self._command_min, keys, dist)
+            command = self._command_min[keys]
+            self._command_min[keys] = math.inf
+            meas = self._measured_min[keys]
+            closer = meas < command
+            if closer.any():
+                offsets = np.where(closer, np.minimum(command - meas, self.max_lag_offset_m), 0.0)
+                margins = margins + offsets
+                self._lag = (keys[closer], offsets[closer])
         gap = dist - margins
         contacts = data.contact
-        geoms = contacts.geom[idx]
-        normal = contacts.frame[idx, :3]
-        half = (0.5 * dist)[:, None] * normal
-        pos = contacts.pos[idx]
-        # d(dist)/dq = n . (J2(p2) - J1(p1)), with the normal pointing from geom1 to geom2 and p1, p2 the witness
-        # points on either side of the contact midpoint; the row bounds -d'(q) dq, so both sides in one pass:
-        # row = n . J1(p1) + (-n) . J2(p2).
-        both = self._rows(data, geoms.T.ravel(), np.concatenate((pos - half, pos + half)),
-                          np.concatenate((normal, -normal)))
-        G = both[:n] + both[n:]
-        G[:, self._jaw_dof] = 0.0  # the jaw is not an IK variable
+        geoms = self._geoms
+        G = self._rows(data, geoms, contacts.frame[idx, :3], contacts.pos[idx])
         self._G, self._gap = G, gap
         i_min = int(np.argmin(dist))
         self.min_distance_m = float(dist[i_min])
         self.closest = col.pair_name(int(geoms[i_min, 0]), int(geoms[i_min, 1]))
         self.clearance_above_margin_m = min(above, float(gap.min()))
 
-    def _rows(self, data: Any, geoms: NDArray[np.int32], points_world: NDArray[np.float64],
-              normals: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``n . J(p)`` per contact point ``p`` fixed to a geom's body (zero rows for static bodies).
+    def _rows(self, data: Any, geoms: NDArray[np.int32], normals: NDArray[np.float64],
+              points_world: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The rows ``-d'(q)`` of contacts between ``geoms[:, 0]`` and ``geoms[:, 1]`` (normals from the first).
 
-        One ``mj_jacBody`` per distinct body instead of one ``mj_jac`` per point: a point ``p`` on body ``b``
-        moves with ``v_b + w_b x (p - x_b)``, so ``n . J(p) = n . Jp_b + ((p - x_b) x n) . Jr_b``.
+        ``d'(q) = n . (J2(p2) - J1(p1))``, with ``p1``, ``p2`` the witness points on either side of the contact
+        point ``p``, both on its normal line. A hinge dof with world axis ``a`` through ``x`` moves a point ``p``
+        of a body below it with ``a x (p - x)``, so ``n . J(p) = (p x n) . a + n . (x x a)``: the same for every
+        point on the normal line (a slide dof: ``n . a``). One product with the dofs' Plücker coordinates
+        ``[a; x x a]`` gives ``n . J`` for both sides; a side counts where the dof moves its geom's body.
         """
-        col = self.collision
-        out = np.zeros((len(geoms), self._nv))
-        sel = np.flatnonzero(self._geom_moves[geoms])
-        if len(sel) == 0:
-            return out
-        bodies = col.geom_body[geoms[sel]]
-        jac, views = self._body_jac, self._body_jac_views
-        model, jac_body = col.model, self._mujoco.mj_jacBody
-        for b in set(bodies.tolist()):
-            jac_body(model, data, *views[b], b)
-        n = normals[sel]
-        r = points_world[sel] - data.xpos[bodies]
-        # [n, r x n] . [Jp; Jr] (np.cross costs more than the rest of the row build at these sizes).
-        coeff = np.empty((len(sel), 1, 6))
-        coeff[:, 0, :3] = n
-        coeff[:, 0, 3:] = r[:, _YZX] * n[:, _ZXY] - r[:, _ZXY] * n[:, _YZX]
-        out[sel] = (coeff @ jac[bodies])[:, 0]
-        return out
+        dof_joint = self._dof_joint
+        if dof_joint is None:  # one dof per joint, in order
+            axis, anchor = data.xaxis, data.xanchor
+        else:
+            axis, anchor = data.xaxis[dof_joint], data.xanchor[dof_joint]
+        moment = (anchor[:, :, None] * axis[:, None, :]).reshape(-1, 9) @ _LEVI_CIVITA  # x x a, per dof
+        plucker = np.empty((12, self._nv))
+        if self._all_hinge:
+            plucker[:9] = _LEVI_CIVITA @ axis.T  # (p x n) . a = sum_ij p_i n_j (e_i x e_j) . a
+            plucker[9:] = moment.T
+        else:
+            plucker[:9] = _LEVI_CIVITA @ np.where(self._dof_hinge, axis, 0.0).T
+            plucker[9:] = np.where(self._dof_hinge, moment, axis).T
+        coeff = np.empty((len(geoms), 12))
+        np.multiply(points_world[:, :, None], normals[:, None, :], out=coeff[:, :9].reshape(-1, 3, 3))
+        coeff[:, 9:] = normals
+        return np.asarray((coeff @ plucker) * self._pair_dof_moves[geoms[:, 0], geoms[:, 1]])
 
     def inequalities(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The prepared rows as ``(G, h)`` with ``G dq <= h``."""
@@ -446,20 +488,33 @@ class CollisionAwareIK:
         self._box_upper = np.asarray(model.jnt_range[limited, 1], dtype=np.float64)
         nv = int(model.nv)
         self._free_lb, self._free_ub = np.full(nv, -_QP_INF), np.full(nv, _QP_INF)
+        self._box_all = bool(np.array_equal(self._box_qadr, np.arange(nv))
+                             and np.array_equal(self._box_dof, self._box_qadr))
+        arm = np.asarray(self.collision.arm_dofadr)
+        first = int(arm[0])  # a slice where the arm's dofs are contiguous (cheaper than an index array)
+        self._arm_dofs: Any = (slice(first, first + len(arm)) if np.array_equal(arm, np.arange(first, first + len(arm)))
+                               else arm)
+        self._no_lower = np.full(64, -_QP_INF)  # the collision rows' lower bounds (grown on demand)
         self._no_rows = np.zeros((0, nv))
         self._senses = [np.zeros(nv, dtype=np.intc)]  # by constraint count, grown on demand
         self._target_wxyz_xyz = np.zeros(7)
         #: What evaluate() collided last: (qpos bytes, scene version, contact distances); None: nothing reusable.
         self._evaluated: tuple[bytes, int, NDArray[np.float64]] | None = None
+        self._loaded: tuple[bytes, int] = (b"", -1)  # joints and scene version _load ran the kinematics for
         self._cost_mode: str | None = None  # the tracking mode the frame task's costs are set for
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
-        self._q[col.arm_qadr] = q_arm
+        self._q[col._arm_q] = q_arm
         self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
-        if self._evaluated is not None and self._evaluated[0] != self._q.tobytes():
+        q_bytes = self._q.tobytes()
+        if self._evaluated is not None and self._evaluated[0] != q_bytes:
             self._evaluated = None  # another configuration: the contacts evaluate() left are not its
+        loaded = (q_bytes, col.version)  # object poses move static bodies: their kinematics count too
+        if loaded == self._loaded and q_bytes == self.configuration.data.qpos.tobytes():
+            return  # loaded last (by us, and nothing changed since): the kinematics are current
         self.configuration.update(self._q)
+        self._loaded = loaded
 
     def evaluate(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> tuple[CollisionModel, Any]:
         """Load and collide a configuration on the IK's own model; return the model and its data.
@@ -531,11 +586,15 @@ class CollisionAwareIK:
 
     def _box(self, dt: float, accel: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Lower and upper displacement bounds per dof: the position, speed and (optionally) acceleration boxes."""
-        lb, ub = self._free_lb.copy(), self._free_ub.copy()
-        q = self.configuration.data.qpos[self._box_qadr]
-        lb[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_lower - q)
-        ub[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_upper - q)
-        arm = self.collision.arm_dofadr
+        if self._box_all:  # every dof limited, in order: the box is the position limit itself
+            q = self.configuration.data.qpos
+            lb, ub = POSITION_LIMIT_GAIN * (self._box_lower - q), POSITION_LIMIT_GAIN * (self._box_upper - q)
+        else:
+            lb, ub = self._free_lb.copy(), self._free_ub.copy()
+            q = self.configuration.data.qpos[self._box_qadr]
+            lb[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_lower - q)
+            ub[self._box_dof] = POSITION_LIMIT_GAIN * (self._box_upper - q)
+        arm = self._arm_dofs
         lo, hi = self._speed_limit.bounds(dt)
         if accel:
             lo_a, hi_a = self.accel_limit.bounds(dt)
@@ -555,7 +614,9 @@ class CollisionAwareIK:
         lb, ub = self._box(dt, accel)
         if collisions and self.collision_limit.rows:
             A, h = self.collision_limit.inequalities()
-            upper, lower = np.concatenate((ub, h)), np.concatenate((lb, np.full(len(h), -_QP_INF)))
+            if len(h) > len(self._no_lower):
+                self._no_lower = np.full(2 * len(h), -_QP_INF)
+            upper, lower = np.concatenate((ub, h)), np.concatenate((lb, self._no_lower[:len(h)]))
         else:
             A, upper, lower = self._no_rows, ub, lb
         senses = self._senses
@@ -637,10 +698,13 @@ class CollisionAwareIK:
             log.debug("IK: no feasible step (closest %s at %.4f m)", lim.closest, lim.min_distance_m)
             zero = np.zeros(NUM_ARM_JOINTS)
             return IKStep(q.copy(), zero, lim.min_distance_m, lim.closest, lim.rows, False, relaxed)
-        # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly.
-        dq_arm = dq[col.arm_dofadr].clip(*self._speed_limit.bounds(self.dt_s))
+        # The QP meets its boxes only to the solver's tolerance (about 0.1 % seen): clip onto them exactly
+        # (np.minimum(np.maximum()) is what clip computes, without its Python-level dispatch).
+        lo, hi = self._speed_limit.bounds(self.dt_s)
+        dq_arm = np.minimum(np.maximum(dq[col.arm_dofadr], lo), hi)
         if not relaxed:
-            dq_arm = dq_arm.clip(*self.accel_limit.bounds(self.dt_s))
+            lo, hi = self.accel_limit.bounds(self.dt_s)
+            dq_arm = np.minimum(np.maximum(dq_arm, lo), hi)
         return IKStep(q + dq_arm, dq_arm, lim.min_distance_m, lim.closest, lim.rows, True, relaxed)
 
     def solve(self, body_T_target: Pose, q_init_rad: ArrayLike, jaw_open_fraction: float = 0.0,
