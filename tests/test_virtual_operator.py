@@ -182,3 +182,22 @@ def test_operator_goes_on_when_the_grasp_held_or_nobody_can_tell(holding: bool |
     robot.holding = holding
     operator = VirtualOperator(_grasp_phases(), ControlConfig(), robot.view)
     assert _run(robot, operator, 60.0) == ["above", "fist", "lift", "did it come up?", "release"]
+
+
+def test_a_correcting_operator_goes_on_when_the_robot_hand_stopped_short() -> None:
+    """Lowering an object into the box: it stands on the floor 3 cm early; the operator sees the hand stop."""
+    robot = _Robot()
+    robot.holding = True
+    down = MoveTo(np.array([0.4, -0.55, -0.30]), 0.0, Gesture.FIST, "lower", hold_s=0.4, wait_s=6.0)
+    operator = VirtualOperator([down, Show(Gesture.OPEN_PALM, 0.5, "release")], ControlConfig(), robot.view)
+    stopped = np.array([0.4, -0.55, -0.27])  # out of the 1.5 cm tolerance
+    t, switched = 0.0, None
+    while t < 20.0 and switched is None:
+        operator.at(t)
+        if operator.phase is not down:
+            switched = t
+        robot.hand = stopped.copy()
+        t += 1 / 30
+    assert switched is not None
+    # The move itself, the hold, then half a second of a still hand: well before the 6 s wait is over.
+    assert down.move_s + down.hold_s + 0.5 <= switched < down.move_s + down.hold_s + 1.0
