@@ -36,7 +36,7 @@ from camteleop.types import ArmCommand, CommandSource, ControlMode, OperatorObse
 
 log = logging.getLogger(__name__)
 
-#: An allowed object stays allowed until the hand is this far from where it last qualified, metres.
+#: An allowed object stays allowed until the hand has moved this far relative to it since it last qualified, metres.
 RELEASE_CLEAR_M = 0.15
 
 
@@ -80,7 +80,7 @@ class Autonomy:
         self.selector = TargetSelector(cfg.detection)
         self.estimates: list[ObjectEstimate] = []
         self._allowed: set[str] = set()
-        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand position when it last qualified
+        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand minus object when it last qualified
         self.target: ObjectEstimate | None = None
 
     def observe(self, now_s: float, body_T_hand: Pose) -> None:
@@ -132,12 +132,15 @@ class Autonomy:
             radius = self.cfg.grasp.over_object_radius_m
             allowed.update(n for n, pose in poses.items()
                            if np.linalg.norm(pose.translation[:2] - p[:2]) < radius)
-            # An object stays allowed until the hand is RELEASE_CLEAR_M from where it last qualified: a released
-            # (or toppled) object is still between the jaws until the hand has backed off.
+            # An object stays allowed until the hand has moved RELEASE_CLEAR_M relative to it since it last
+            # qualified: a released (or toppled) object is still between the jaws until the hand has backed off,
+            # and one that hangs on the open jaws moves with the hand (as an obstacle the collision avoidance
+            # would push the arm away from it for ever, dragging it along).
             for name in allowed:
-                self._sticky[name] = p.copy()
-            for name, p_last in list(self._sticky.items()):
-                if float(np.linalg.norm(p - p_last)) < RELEASE_CLEAR_M:
+                if name in poses:
+                    self._sticky[name] = p - poses[name].translation
+            for name, offset in list(self._sticky.items()):
+                if name in poses and float(np.linalg.norm(p - poses[name].translation - offset)) < RELEASE_CLEAR_M:
                     allowed.add(name)
                 else:
                     del self._sticky[name]
