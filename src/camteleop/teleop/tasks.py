@@ -22,10 +22,11 @@ from camteleop.virtual.operator import CheckHeld, FollowRobot, MoveTo, Phase, Sh
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
 CARRY_HEIGHT_M = 0.36  # hand height while carrying: a 23 cm can clears the bottle and the box walls
-#: The held object's bottom above the box floor when the operator opens the hand: released higher (8 cm, and
-#: still at 3 cm on some seeds), the opening jaw kicked a tall bottle's neck sideways and it tipped over and hung
-#: on the jaw by its neck.
-RELEASE_GAP_M = 0.01
+#: Where the operator aims the held object's bottom when lowering it into the box, above the floor: a little
+#: below it, so that the object stands on the floor when the hand opens (the operator stops when the hand stops;
+#: where the jaws hold it varies by centimetres). Released higher (8 cm, and still at 1-3 cm on some seeds), the
+#: opening jaw kicked a tall bottle's neck sideways, and it tipped over and hung on the jaw by its neck.
+RELEASE_GAP_M = -0.005
 #: Where in the box the hand lets go of each object, (x, y) from the box's centre in metres: apart (an object
 #: released on top of another tips over and is thrown out), and where the opening jaw has room inside the
 #: walls: it swings away from the shoulder, towards the box's far (right) wall, and its pads pass within 1 cm

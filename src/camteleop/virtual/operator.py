@@ -66,7 +66,7 @@ class Phase(abc.ABC):
 
 #: Largest visual correction of the wrist (marker frame, metres): about 4.5 cm of robot motion at the default scale.
 MAX_CORRECTION_M = 0.03
-#: A robot hand that moved less than STILL_M in STILL_S (after the hold) has stopped: the operator goes on.
+#: A robot hand that came no STILL_M closer to the goal in STILL_S (after the hold) has stopped short.
 STILL_M, STILL_S = 0.003, 0.5
 
 
@@ -87,11 +87,11 @@ class MoveTo(Phase):
     reach_m: float | None = None
     #: Aim relative to an object as it stands when the phase starts: (name, offset from its base centre).
     on_object: tuple[str, FloatArray] | None = None
-    _still: tuple[FloatArray, float] | None = None  # where the robot's hand was when it last moved, and when
+    _progress: tuple[float, float] | None = None  # the hand's closest approach to the goal so far, and when
 
     def begin(self, view: OperatorView) -> None:
         """The phase starts: aim at the object where it stands now (a failed grasp may have pushed it)."""
-        self._still = None
+        self._progress = None
         if self.on_object is not None and view.objects_p_body is not None:
             name, offset = self.on_object
             if name in view.objects_p_body:
@@ -106,22 +106,22 @@ class MoveTo(Phase):
 
         A correcting operator also waits (up to ``wait_s`` more) until the robot's hand is within
         ``tolerance_m`` of the goal, as a person watching the robot would before the next step, unless the hand
-        has stopped short (``STILL_M`` in ``STILL_S``: the held object stands on the box floor, say). One that does
-        not correct waits the same way for the hand to come within ``reach_m`` when that is set (a robot that lags
-        behind the wrist on a slow link has not lifted the object yet when the wrist is up).
+        has stopped short (no ``STILL_M`` closer in ``STILL_S``: the held object stands on the box floor, say).
+        One that does not correct waits the same way for the hand to come within ``reach_m`` when that is set (a
+        robot that lags behind the wrist on a slow link has not lifted the object yet when the wrist is up).
         """
-        hand = view.body_T_hand.translation
-        if self._still is None or float(np.linalg.norm(hand - self._still[0])) > STILL_M:
-            self._still = (hand.copy(), elapsed_s)
+        miss = float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation))
+        if self._progress is None or miss < self._progress[0] - STILL_M:
+            self._progress = (miss, elapsed_s)
         due = self.move_s + self.hold_s
         if elapsed_s < due:
             return False
         tolerance = self.tolerance_m if self.correct else self.reach_m
         if tolerance is None or elapsed_s >= due + self.wait_s:
             return True
-        if self.correct and elapsed_s - max(self._still[1], due) >= STILL_S:
+        if self.correct and elapsed_s - max(self._progress[1], due) >= STILL_S:
             return True
-        return float(np.linalg.norm(np.asarray(self.p_body, float) - hand)) < tolerance
+        return miss < tolerance
 
 
 @dataclass
