@@ -33,6 +33,7 @@ class RunLog:
     target_est_body: list[np.ndarray | None] = field(default_factory=list)
     hand_body: list[np.ndarray] = field(default_factory=list)
     following: list[bool] = field(default_factory=list)
+    blocked_ticks: int = 0  # ticks the hand was held back by contact (left out of the end-effector error)
     min_clearance_m: float = float("inf")
     commands_rejected: int = 0
     commands_clamped: int = 0
@@ -58,6 +59,7 @@ class RunLog:
             "duration_s": round(self.duration_s, 2),
             "wrist_error_m": summary_stats(wrist_err),
             "ee_error_m": summary_stats(ee_err),
+            "ee_error_ticks": {"counted": len(ee_err), "blocked_by_contact": self.blocked_ticks},
             "min_clearance_m": None if not np.isfinite(self.min_clearance_m) else round(self.min_clearance_m, 4),
             "commands_sent": self.commands_sent,
             "commands_rejected": self.commands_rejected,

@@ -51,6 +51,8 @@ SCENARIOS: dict[str, tuple[str, tuple[str, ...]]] = {
 MODES = ("manual", "semi")
 #: The operator counts as holding still below this wrist speed, for at least SETTLED_S (end-effector error).
 SETTLED_SPEED_M_S, SETTLED_S = 0.05, 0.5
+#: The arm is held back by contact when its hand is this far from the hand pose it was commanded to, metres.
+BLOCKED_M = 0.02
 
 
 def demo_config(cfg: Config) -> Config:
@@ -213,10 +215,15 @@ class RunRecorder:
         # held still for a moment (and for as long as the arm needs to catch up at its speed limit) and the arm is
         # not re-engaging (the lag behind a moving wrist and the slow catch-up after a loss are the speed limits'
         # doing, plotted separately).
-        cmd = record.command
+        # Nor is it held back by contact (the object it holds standing on the box floor, the jaws set down on an
+        # object's top): the hand is then short of the pose the safety layer commanded, which it would reach free.
+        cmd, sent = record.command, decision.sent
+        blocked = bool(sent is not None and sent.body_T_hand_target is not None and float(np.linalg.norm(
+            sent.body_T_hand_target.translation - run.hand_body[-1])) > BLOCKED_M)
+        run.blocked_ticks += blocked
         run.following.append(bool(cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
                                   and decision.action == "follow" and not decision.clamped_workspace
-                                  and not decision.converging
+                                  and not decision.converging and not blocked
                                   and t - self._slow_since >= SETTLED_S + self._catch_up_s))
 
 

@@ -67,7 +67,7 @@ class Phase(abc.ABC):
 #: Largest visual correction of the wrist (marker frame, metres): about 4.5 cm of robot motion at the default scale.
 MAX_CORRECTION_M = 0.03
 #: A robot hand that came no STILL_M closer to the goal in STILL_S (after the hold) has stopped short.
-STILL_M, STILL_S = 0.003, 0.5
+STILL_M, STILL_S = 0.005, 0.5
 
 
 @dataclass
