@@ -33,7 +33,7 @@ class RunLog:
     target_est_body: list[np.ndarray | None] = field(default_factory=list)
     hand_body: list[np.ndarray] = field(default_factory=list)
     following: list[bool] = field(default_factory=list)
-    blocked_ticks: int = 0  # ticks the hand was held back by contact (left out of the end-effector error)
+    blocked_ticks: int = 0  # following ticks the hand was held back by contact (left out of the end-effector error)
     min_clearance_m: float = float("inf")
     commands_rejected: int = 0
     commands_clamped: int = 0

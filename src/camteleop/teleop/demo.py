@@ -220,11 +220,11 @@ class RunRecorder:
         cmd, sent = record.command, decision.sent
         blocked = bool(sent is not None and sent.body_T_hand_target is not None and float(np.linalg.norm(
             sent.body_T_hand_target.translation - run.hand_body[-1])) > BLOCKED_M)
-        run.blocked_ticks += blocked
-        run.following.append(bool(cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
-                                  and decision.action == "follow" and not decision.clamped_workspace
-                                  and not decision.converging and not blocked
-                                  and t - self._slow_since >= SETTLED_S + self._catch_up_s))
+        following = bool(cmd is not None and cmd.source in (CommandSource.MANUAL, CommandSource.ASSIST)
+                         and decision.action == "follow" and not decision.clamped_workspace
+                         and not decision.converging and t - self._slow_since >= SETTLED_S + self._catch_up_s)
+        run.blocked_ticks += following and blocked
+        run.following.append(following and not blocked)
 
 
 def demo_goals(runs: list[RunLog]) -> dict[str, bool]:
