@@ -166,6 +166,7 @@ def test_hand_image_with_depth_intrinsics_and_pose(server):
 
 
 def test_grasp_through_the_manipulation_api_lifts_the_cup(server):
+    server.robot.reset_objects()  # the cup as the scene has it, whatever earlier tests did to it
     with SpotRobot(spot_config(server), credentials=CREDS) as robot:
         _look_down(robot)
         image = robot.hand_image()
@@ -188,6 +189,8 @@ def test_grasp_through_the_manipulation_api_lifts_the_cup(server):
 
 
 def test_grasp_failure_states_are_reported(server):
+    # The cup the test before dropped from a 10 cm lift may lie on its side; the grasp wanted here is on it upright.
+    server.robot.reset_objects()
     with SpotRobot(spot_config(server), credentials=CREDS) as robot:
         image = robot.hand_image()  # at the ready pose the camera looks at the horizon: no depth at the top
         assert not np.isfinite(image.frame.depth_m[5, 320])
