@@ -51,9 +51,6 @@ CAMERAS = ("scene", "hand")
 FAULTS = ("unresponsive", "estop")
 #: Unstowed arm, elbow up: hand level at about (0.75, 0, 0.30) m in the body frame.
 READY_Q_RAD: tuple[float, ...] = (0.0, -1.83, 2.57, 0.0, -0.74, 0.0)
-#: World minus body frame origin (an array: subtracting a tuple converts it on every call).
-_BODY_IN_WORLD = np.array((0.0, 0.0, BODY_HEIGHT_M))
-_BODY_IN_WORLD.setflags(write=False)
 _INITIAL_POSES = {"stow": STOW_Q_RAD, "ready": READY_Q_RAD}
 @dataclass(frozen=True)
 class ContactInfo:
@@ -250,7 +247,7 @@ class SimRobot(RobotBackend):
         data = self._live()
         p_world = data.site_xpos[self._hand_site]
         # MuJoCo's frame matrix is a rotation by construction (Pose's own test is most of this call's cost).
-        body_T_hand = trusted_pose(data.site_xmat[self._hand_site].reshape(3, 3), p_world - _BODY_IN_WORLD)
+        body_T_hand = trusted_pose(data.site_xmat[self._hand_site].reshape(3, 3), p_world - WORLD_T_BODY.translation)
         t_s = float(data.time)
         if self._held_at[0] != t_s:  # the contacts change only when the physics steps
             self._held_at = (t_s, self.held_object())

@@ -39,7 +39,7 @@ from camteleop.geometry import Pose
 from camteleop.mjrender import import_mujoco
 from camteleop.robots.base import ARM_JOINT_NAMES, JAW_OPEN_RAD, NUM_ARM_JOINTS, SPOT_JAW_JOINT
 from camteleop.robots.scenes import DEFAULT_SCENE, SceneSpec, build_xml, get_scene
-from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M, COLLISION_BITS
+from camteleop.robots.spot_model import ARM_SELF_COLLISION_PAIRS, BODY_HEIGHT_M, COLLISION_BITS, WORLD_T_BODY
 
 log = logging.getLogger(__name__)
 
@@ -50,9 +50,6 @@ _MIN_CONTACT_M = 1e-4
 #: A pair already inside its margin may get this much closer in a move that backs away (numerical noise), metres.
 BACK_AWAY_TOL_M = 1e-6
 
-#: World minus body frame origin (an array: subtracting a tuple converts it on every call).
-_BODY_IN_WORLD = np.array((0.0, 0.0, BODY_HEIGHT_M))
-_BODY_IN_WORLD.setflags(write=False)
 _MOVING_BITS = (COLLISION_BITS["arm"], COLLISION_BITS["gripper"])
 _MOVING_MASK = COLLISION_BITS["arm"] | COLLISION_BITS["gripper"]
 _STATIC_MASK = sum(COLLISION_BITS.values()) & ~_MOVING_MASK
@@ -255,7 +252,7 @@ class CollisionModel:
         """``body_T_hand`` as (rotation 3x3, position) copies, without building a :class:`Pose`."""
         d = self.data if data is None else data
         return (d.site_xmat[self.hand_site].reshape(3, 3).copy(),
-                d.site_xpos[self.hand_site] - _BODY_IN_WORLD)
+                d.site_xpos[self.hand_site] - WORLD_T_BODY.translation)  # an array: no tuple conversion
 
     def pair_name(self, geom1: int, geom2: int) -> tuple[str, str]:
         """Geom names of a contact, proxies reported as their capsule."""
@@ -485,11 +482,11 @@ class CollisionChecker:
                                                       f"margin {margin * 1000:.0f} mm)")
         return CollisionReport(True, dist, pair)
 
-    def pair_slack(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> dict[tuple[int, int], float]:
+    def pair_slack(self, q_arm_rad: ArrayLike, jaw_open_fraction: float) -> dict[int, float]:
         """Per geom pair within the report distance: its distance minus its margin (negative: too close), metres.
 
-        Computed on the checker's own model; pairs are (smaller, larger) geom ids, the smallest slack of a pair's
-        contacts.
+        Computed on the checker's own model; keyed by :attr:`CollisionModel.pair_key`, the smallest slack of a
+        pair's contacts.
         """
         col = self.collision
         col.set_configuration(arm_vector(q_arm_rad), jaw_open_fraction)
@@ -498,9 +495,10 @@ class CollisionChecker:
         n = d.ncon
         if n == 0:
             return {}
-        out: dict[tuple[int, int], float] = {}
-        for (g1, g2), slack in zip(d.contact.geom[:n].tolist(), self._slack(d.contact, n).tolist(), strict=True):
-            key = (g1, g2) if g1 < g2 else (g2, g1)
+        geom = d.contact.geom[:n]
+        out: dict[int, float] = {}
+        for key, slack in zip(col.pair_key[geom[:, 0], geom[:, 1]].tolist(), self._slack(d.contact, n).tolist(),
+                              strict=True):
             if slack < out.get(key, math.inf):
                 out[key] = slack
         return out
@@ -531,12 +529,13 @@ class CollisionChecker:
         if not before or min(before.values()) >= 0.0:
             return report
         after = self.pair_slack(q_to_rad, jaw_to)
-        inside = {pair: slack for pair, slack in after.items() if slack < 0.0}
-        for pair, slack in inside.items():
-            if slack < before.get(pair, math.inf) - BACK_AWAY_TOL_M:
+        inside = {key: slack for key, slack in after.items() if slack < 0.0}
+        for key, slack in inside.items():
+            if slack < before.get(key, math.inf) - BACK_AWAY_TOL_M:
                 return report
-        names = ", ".join("{}-{} {:.1f} mm".format(*self.collision.pair_name(*pair), -slack * 1000)
-                          for pair, slack in inside.items())
+        ngeom = int(self._model.ngeom)
+        names = ", ".join("{}-{} {:.1f} mm".format(*self.collision.pair_name(*divmod(key, ngeom)), -slack * 1000)
+                          for key, slack in inside.items())
         return CollisionReport(True, report.min_distance_m, report.closest,
                                f"backing away: inside the margin by {names}", backing_away=True)
 

@@ -80,7 +80,7 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
     """
     floor = _box_floor_body(scene)
     box = floor + np.array([*BOX_SLOTS_M[slot % len(BOX_SLOTS_M)], 0.0])
-    hand_above_bottom = p_grasp[2] - (scene.object(name).pos_m[2] - BODY_HEIGHT_M)
+    hand_above_bottom = p_grasp[2] - _base_body(scene, name)[2]
     up = np.array([p_grasp[0], p_grasp[1], CARRY_HEIGHT_M])
     via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
