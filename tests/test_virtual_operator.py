@@ -201,3 +201,38 @@ def test_a_correcting_operator_goes_on_when_the_robot_hand_stopped_short() -> No
     assert switched is not None
     # The move itself, the hold, then half a second of a still hand: well before the 6 s wait is over.
     assert down.move_s + down.hold_s + 0.5 <= switched < down.move_s + down.hold_s + 1.0
+
+
+@pytest.mark.parametrize("landings", [1, 5])
+def test_operator_lifts_and_aims_again_when_the_jaws_come_down_on_the_object(landings: int) -> None:
+    """Lowering the open jaws beside the can, the hand stops 3 cm high (on the can's rim): a person sees it."""
+    robot = _Robot()
+    goal = np.array([0.67, 0.14, 0.065])
+    above = MoveTo(goal + np.array([0.0, 0.0, 0.08]), 0.0, Gesture.OPEN_PALM, "just above", hold_s=0.3)
+    down = MoveTo(goal, 0.0, Gesture.OPEN_PALM, "down", speed_mps=0.08, hold_s=1.2, landed_back=1)
+    operator = VirtualOperator([above, down, Show(Gesture.FIST, 0.5, "fist")], ControlConfig(), robot.view)
+    labels: list[str] = []
+    left_down_after: list[float] = []
+    t, t_down = 0.0, 0.0
+    while t < 60.0 and not operator.done:
+        operator.at(t)
+        phase = operator.phase
+        label = phase.label if phase is not None else "done"
+        if not labels or labels[-1] != label:
+            if labels and labels[-1] == "down":
+                left_down_after.append(t - t_down)
+            t_down = t
+            labels.append(label)
+        if phase is down and labels.count("down") <= landings:
+            robot.hand = goal + np.array([0.0, 0.0, 0.03])  # on the rim
+        elif isinstance(phase, MoveTo):
+            robot.hand = np.asarray(phase.p_body, float).copy()
+        t += 1 / 30
+    # One landing: a second try that reaches the goal. More: two tries more (landing_tries), then a person
+    # goes on with the hand where it stopped rather than loop for ever.
+    tries = 2 if landings == 1 else 3
+    assert labels == ["just above", "down"] * tries + ["fist", "done"]
+    # Each landing is seen half a second after the hand stopped, well before the slow move would have ended.
+    assert down.move_s > 1.0
+    assert all(dt < 0.7 for dt in left_down_after[:min(landings, 2)])
+    assert landings == 1 or left_down_after[2] > down.move_s + down.hold_s

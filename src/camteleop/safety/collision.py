@@ -13,10 +13,11 @@ updates. Only the pairs that matter generate contacts:
 The shoulder housing is a capsule on the sh0 axis, so its distance to anything static never changes; it only
 takes part in the self-collision pairs (otherwise its constant 13 mm gap to the body would count as a violation).
 
-Every collision geom gets the model's contact distance as its MuJoCo margin, so one ``mj_collision`` call (C
-broadphase and narrowphase) returns every pair closer than that distance with its signed distance, points and
-normal. The IK model adds sphere proxies at both ends of every arm and gripper capsule: a capsule lying flat
-against a box has one closest point that jumps between its ends, the end spheres constrain both.
+Every collision geom gets half the model's contact distance as its MuJoCo margin (MuJoCo adds the margins of a
+pair's two geoms), so one ``mj_collision`` call (C broadphase and narrowphase) returns every pair closer than that
+distance with its signed distance, points and normal. The IK model adds sphere proxies at both ends of every arm
+and gripper capsule: a capsule lying flat against a box has one closest point that jumps between its ends, the end
+spheres constrain both.
 
 Frames: poses in and out are in the Spot ``body`` frame; the model's world frame has the floor at z = 0 and the
 body frame at :data:`~camteleop.robots.spot_model.WORLD_T_BODY`. Units: metres, radians.
@@ -139,7 +140,8 @@ class CollisionModel:
                 spec.delete(joint)  # objects become static bodies placed by set_object_pose
         for actuator in list(spec.actuators):
             spec.delete(actuator)
-        margin = self.contact_distance_m
+        # A pair's margin is the sum of its geoms' (MuJoCo 4.0): half each, or twice the contacts to compute.
+        margin = self.contact_distance_m / 2.0
         for geom in list(spec.geoms):
             if geom.contype == 0 and geom.conaffinity == 0:
                 spec.delete(geom)  # visual only

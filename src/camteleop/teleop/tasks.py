@@ -118,7 +118,7 @@ def manual_task(scene: SceneSpec, objects: tuple[str, ...], grasp: GraspConfig) 
             MoveTo(grasp_p + JUST_ABOVE_M, yaw, G.OPEN_PALM, f"just above the {name}", speed_mps=0.15, hold_s=1.0,
                    on_object=_at(scene, name, grasp_p + JUST_ABOVE_M)),
             MoveTo(grasp_p, yaw, G.OPEN_PALM, f"down to the {name}", speed_mps=0.08, hold_s=1.2,
-                   on_object=_at(scene, name, grasp_p)),
+                   on_object=_at(scene, name, grasp_p), landed_back=1),
             Show(G.FIST, 1.2, f"fist: close on the {name}"),
             *_carry_to_box(scene, name, grasp_p, yaw, G.FIST, slot, retry_back=4),
         ]

@@ -68,6 +68,8 @@ class Phase(abc.ABC):
 MAX_CORRECTION_M = 0.03
 #: A robot hand that came no STILL_M closer to the goal in STILL_S (after the hold) has stopped short.
 STILL_M, STILL_S = 0.005, 0.5
+#: A hand lowered to an object that stops this far above its goal has come down on the object, metres.
+LANDED_M = 0.02
 
 
 @dataclass
@@ -87,11 +89,17 @@ class MoveTo(Phase):
     reach_m: float | None = None
     #: Aim relative to an object as it stands when the phase starts: (name, offset from its base centre).
     on_object: tuple[str, FloatArray] | None = None
+    #: Lowering the hand beside an object: when the hand stops ``LANDED_M`` above the goal (the jaws came down on
+    #: the object's top), go back this many phases and aim again, at most ``landing_tries`` times; 0: never.
+    landed_back: int = 0
+    landing_tries: int = 2
     _progress: tuple[float, float] | None = None  # the hand's closest approach to the goal so far, and when
+    _landed: bool = False
 
     def begin(self, view: OperatorView) -> None:
         """The phase starts: aim at the object where it stands now (a failed grasp may have pushed it)."""
         self._progress = None
+        self._landed = False
         if self.on_object is not None and view.objects_p_body is not None:
             name, offset = self.on_object
             if name in view.objects_p_body:
@@ -113,6 +121,11 @@ class MoveTo(Phase):
         miss = float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation))
         if self._progress is None or miss < self._progress[0] - STILL_M:
             self._progress = (miss, elapsed_s)
+        if (self.landed_back and self.landing_tries > 0 and elapsed_s - self._progress[1] >= STILL_S
+                and view.body_T_hand.translation[2] - self.p_body[2] > LANDED_M):
+            # Seen at once, not only after the move: pressed on longer, a can tips over.
+            self._landed = True
+            return True
         due = self.move_s + self.hold_s
         if elapsed_s < due:
             return False
@@ -122,6 +135,15 @@ class MoveTo(Phase):
         if self.correct and elapsed_s - max(self._progress[1], due) >= STILL_S:
             return True
         return miss < tolerance
+
+    def next_step(self, view: OperatorView) -> int:
+        """See :meth:`Phase.next_step`: back ``landed_back`` phases after the jaws came down on the object."""
+        if not self._landed:
+            return 1
+        self.landing_tries -= 1
+        log.info("virtual operator: %s: the jaws came down on the object; aiming again (%d more tries)",
+                 self.label, self.landing_tries)
+        return -self.landed_back
 
 
 @dataclass
@@ -250,7 +272,10 @@ class VirtualOperator:
             self._start(0, t_s, view)
         phase = self.phase
         while phase is not None and phase.finished(t_s - self._phase_t0, view):
-            self._start(self._i + phase.next_step(view), t_s, view)
+            step = phase.next_step(view)
+            if step < 0:  # trying again: a person aims afresh, not by what the failed try looked like
+                self._correction = np.zeros(3)
+            self._start(self._i + step, t_s, view)
             phase = self.phase
         if phase is None:
             self.done = True
