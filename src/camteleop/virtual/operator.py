@@ -272,10 +272,10 @@ class VirtualOperator:
             self._start(0, t_s, view)
         phase = self.phase
         while phase is not None and phase.finished(t_s - self._phase_t0, view):
-            step = phase.next_step(view)
-            if step < 0:  # trying again: a person aims afresh, not by what the failed try looked like
+            go = phase.next_step(view)
+            if go < 0:  # trying again: a person aims afresh, not by what the failed try looked like
                 self._correction = np.zeros(3)
-            self._start(self._i + step, t_s, view)
+            self._start(self._i + go, t_s, view)
             phase = self.phase
         if phase is None:
             self.done = True
