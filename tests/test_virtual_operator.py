@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from camteleop.cameras import EndOfStream, open_source
 from camteleop.cameras.synthetic import SyntheticSource
 from camteleop.config import CameraConfig, ControlConfig
+from camteleop.control.mapping import axis_matrix
 from camteleop.errors import CameraError, InvalidInputError
 from camteleop.geometry import Pose, rotation_from_rotvec
 from camteleop.perception.gestures import GeometricGestureClassifier
@@ -205,10 +206,10 @@ def test_a_correcting_operator_goes_on_when_the_robot_hand_stopped_short() -> No
 
 @pytest.mark.parametrize("landings", [1, 5])
 def test_operator_lifts_and_aims_again_when_the_jaws_come_down_on_the_object(landings: int) -> None:
-    """Lowering the open jaws beside the can, the hand stops 3 cm high (on the can's rim): a person sees it."""
+    """Lowering the open jaws beside the can, the hand stops 6 cm high (on the can's rim): a person sees it."""
     robot = _Robot()
     goal = np.array([0.67, 0.14, 0.065])
-    above = MoveTo(goal + np.array([0.0, 0.0, 0.08]), 0.0, Gesture.OPEN_PALM, "just above", hold_s=0.3)
+    above = MoveTo(goal + np.array([0.0, 0.0, 0.1]), 0.0, Gesture.OPEN_PALM, "just above", hold_s=0.3)
     down = MoveTo(goal, 0.0, Gesture.OPEN_PALM, "down", speed_mps=0.08, hold_s=1.2, landed_back=1)
     operator = VirtualOperator([above, down, Show(Gesture.FIST, 0.5, "fist")], ControlConfig(), robot.view)
     labels: list[str] = []
@@ -224,7 +225,7 @@ def test_operator_lifts_and_aims_again_when_the_jaws_come_down_on_the_object(lan
             t_down = t
             labels.append(label)
         if phase is down and labels.count("down") <= landings:
-            robot.hand = goal + np.array([0.0, 0.0, 0.03])  # on the rim
+            robot.hand = goal + np.array([0.0, 0.0, 0.06])  # on the rim
         elif isinstance(phase, MoveTo):
             robot.hand = np.asarray(phase.p_body, float).copy()
         t += 1 / 30
@@ -232,7 +233,36 @@ def test_operator_lifts_and_aims_again_when_the_jaws_come_down_on_the_object(lan
     # goes on with the hand where it stopped rather than loop for ever.
     tries = 2 if landings == 1 else 3
     assert labels == ["just above", "down"] * tries + ["fist", "done"]
-    # Each landing is seen half a second after the hand stopped, well before the slow move would have ended.
+    # Each landing is seen soon after the wrist went 4 cm below the hand, before the slow move would have ended.
     assert down.move_s > 1.0
-    assert all(dt < 0.7 for dt in left_down_after[:min(landings, 2)])
+    assert all(dt < down.move_s for dt in left_down_after[:min(landings, 2)])
     assert landings == 1 or left_down_after[2] > down.move_s + down.hold_s
+
+
+def test_a_robot_lagging_behind_a_slow_descent_has_not_landed() -> None:
+    """The hand follows the wrist 0.25 s late (Spot: 0.22 s): 3-4 cm behind at the fastest, not a landing."""
+    robot = _Robot()
+    goal = np.array([0.67, 0.14, 0.065])
+    robot.hand = goal + np.array([0.0, 0.0, 0.1])
+    above = MoveTo(robot.hand.copy(), 0.0, Gesture.OPEN_PALM, "just above", hold_s=0.3)
+    down = MoveTo(goal, 0.0, Gesture.OPEN_PALM, "down", speed_mps=0.08, hold_s=1.2, landed_back=1)
+    operator = VirtualOperator([above, down, Show(Gesture.FIST, 0.5, "fist")], ControlConfig(), robot.view)
+    control = ControlConfig()
+    a, scale, offset = axis_matrix(control.axis_map), control.scale, np.asarray(control.offset_m)
+    sent: list[np.ndarray] = []
+    labels: list[str] = []
+    behind_m = 0.0
+    dt = 1 / 30
+    t = 0.0
+    while t < 30.0 and not operator.done:
+        truth = operator.at(t)
+        sent.append(offset + scale * a @ truth.p_wrist_marker)
+        robot.hand = sent[max(0, len(sent) - 1 - round(0.25 / dt))]
+        if operator.phase is down:
+            behind_m = max(behind_m, float(robot.hand[2] - sent[-1][2]))
+        label = operator.phase.label if operator.phase is not None else "done"
+        if not labels or labels[-1] != label:
+            labels.append(label)
+        t += dt
+    assert labels == ["just above", "down", "fist", "done"]
+    assert 0.03 < behind_m < 0.04  # a real lag, just below LANDED_M

@@ -32,6 +32,27 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _cpu_times() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs since boot from /proc/stat (Linux), or None."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    # user nice system idle iowait irq softirq steal [guest guest_nice, already counted in user and nice]
+    return (fields[7], sum(fields[:8])) if len(fields) >= 8 else None
+
+
+def _steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Per cent of the CPU time the hypervisor gave to other machines while the benchmark ran.
+
+    On a virtual machine with busy neighbours the figures are that much slower than this CPU's own.
+    """
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return round(100.0 * (after[0] - before[0]) / (after[1] - before[1]), 1)
+
+
 def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 1) -> dict[str, Any]:
     """Run every case and return the figures (plain JSON types).
 
@@ -45,6 +66,7 @@ def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 
     from camteleop.robots.sim import SimRobot
     from camteleop.safety import SafetyLayer
 
+    cpu_before = _cpu_times()
     cfg = SafetyConfig()
     sim_cfg = SimConfig(scene=scene, initial_pose="ready", camera_width=64, camera_height=48)
     with SimRobot(sim_cfg) as robot:
@@ -93,7 +115,7 @@ def run(ticks: int = 1500, plans: int = 5, scene: str = "tabletop", seed: int = 
         counters = layer.counters
     results: dict[str, Any] = {
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": _cores(),
-                    "python": platform.python_version()},
+                    "python": platform.python_version(), "cpu_steal_percent": _steal_percent(cpu_before, _cpu_times())},
         "scene": scene,
         "ik_step_ms": _ms(ik_s),
         "ik_constrained_pairs": {"mean": round(float(np.mean(pairs)), 1), "max": int(np.max(pairs))},

@@ -68,8 +68,9 @@ class Phase(abc.ABC):
 MAX_CORRECTION_M = 0.03
 #: A robot hand that came no STILL_M closer to the goal in STILL_S (after the hold) has stopped short.
 STILL_M, STILL_S = 0.005, 0.5
-#: A hand lowered to an object that stops this far above its goal has come down on the object, metres.
-LANDED_M = 0.02
+#: A hand being lowered that stays LANDED_M above where the wrist has taken it for LANDED_S has come down on
+#: something (the jaws on an object's top). Well above the robot's lag behind a slow descent (2-3 cm).
+LANDED_M, LANDED_S = 0.04, 0.3
 
 
 @dataclass
@@ -89,16 +90,21 @@ class MoveTo(Phase):
     reach_m: float | None = None
     #: Aim relative to an object as it stands when the phase starts: (name, offset from its base centre).
     on_object: tuple[str, FloatArray] | None = None
-    #: Lowering the hand beside an object: when the hand stops ``LANDED_M`` above the goal (the jaws came down on
-    #: the object's top), go back this many phases and aim again, at most ``landing_tries`` times; 0: never.
+    #: Lowering the hand beside an object: when the hand stays behind the wrist (the jaws came down on the
+    #: object's top, see ``LANDED_M``), go back this many phases and aim again, at most ``landing_tries`` times;
+    #: 0: never.
     landed_back: int = 0
     landing_tries: int = 2
     _progress: tuple[float, float] | None = None  # the hand's closest approach to the goal so far, and when
+    _from: FloatArray | None = None  # the robot's hand when the phase began
+    _behind_since: float | None = None  # since when the hand has stayed LANDED_M above the wrist's path
     _landed: bool = False
 
     def begin(self, view: OperatorView) -> None:
         """The phase starts: aim at the object where it stands now (a failed grasp may have pushed it)."""
         self._progress = None
+        self._from = view.body_T_hand.translation.copy()
+        self._behind_since = None
         self._landed = False
         if self.on_object is not None and view.objects_p_body is not None:
             name, offset = self.on_object
@@ -121,8 +127,7 @@ class MoveTo(Phase):
         miss = float(np.linalg.norm(np.asarray(self.p_body, float) - view.body_T_hand.translation))
         if self._progress is None or miss < self._progress[0] - STILL_M:
             self._progress = (miss, elapsed_s)
-        if (self.landed_back and self.landing_tries > 0 and elapsed_s - self._progress[1] >= STILL_S
-                and view.body_T_hand.translation[2] - self.p_body[2] > LANDED_M):
+        if self.landed_back and self.landing_tries > 0 and self._came_down_on_something(elapsed_s, view):
             # Seen at once, not only after the move: pressed on longer, a can tips over.
             self._landed = True
             return True
@@ -135,6 +140,17 @@ class MoveTo(Phase):
         if self.correct and elapsed_s - max(self._progress[1], due) >= STILL_S:
             return True
         return miss < tolerance
+
+    def _came_down_on_something(self, elapsed_s: float, view: OperatorView) -> bool:
+        assert self._from is not None
+        s = minimum_jerk(elapsed_s / self.move_s) if self.move_s > 0 else 1.0
+        path_z = self._from[2] + s * (float(self.p_body[2]) - self._from[2])  # where the wrist has taken the hand
+        if view.body_T_hand.translation[2] - path_z <= LANDED_M:
+            self._behind_since = None
+            return False
+        if self._behind_since is None:
+            self._behind_since = elapsed_s
+        return elapsed_s - self._behind_since >= LANDED_S
 
     def next_step(self, view: OperatorView) -> int:
         """See :meth:`Phase.next_step`: back ``landed_back`` phases after the jaws came down on the object."""
