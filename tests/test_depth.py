@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from camteleop.errors import InvalidInputError
 from camteleop.perception.body import WristDetection
-from camteleop.perception.depth import measure_wrist, sample_depth
-from camteleop.types import Intrinsics, RGBDFrame
+from camteleop.perception.depth import KNUCKLES, measure_wrist, sample_depth, wrist_depth_from_knuckles
+from camteleop.types import HandLandmarks, Intrinsics, RGBDFrame
 
 W, H = 64, 48
 
@@ -169,3 +169,69 @@ def test_measure_wrist_validates() -> None:
         measure_wrist(_frame(_plane()), det, source="elbow")
     with pytest.raises(InvalidInputError, match="odd"):
         measure_wrist(_frame(None), det, window_px=4)
+
+
+WRIST_PX = (20, 24)
+KNUCKLE_PX = {5: (34, 19), 9: (35, 23), 13: (35, 27), 17: (34, 31)}
+WRIST_JOINT_M = 1.46  # the wrist joint's true depth; its skin faces the camera 2.5 cm nearer
+
+
+def _hand(knuckles_nearer_m: float = 0.05, world: bool = True) -> HandLandmarks:
+    """A hand whose knuckles lie ``knuckles_nearer_m`` nearer the camera than its wrist (fingers towards it)."""
+    uv = np.tile(np.array(WRIST_PX, float), (21, 1))
+    z = np.zeros(21)
+    for i, (u, v) in KNUCKLE_PX.items():
+        uv[i] = (u, v)
+        z[i] = -knuckles_nearer_m
+    image_xyz = np.column_stack([uv[:, 0] / W, uv[:, 1] / H, np.zeros(21)])
+    world_m = np.column_stack([(uv - uv.mean(axis=0)) * 0.01, z]) if world else None
+    return HandLandmarks(image_xyz, world_m, "Right", 0.9, (W, H))
+
+
+def _scene(wrist_skin_m: float, knuckle_skin_m: float) -> np.ndarray:
+    depth = _plane(2.0)  # the operator's body behind the arm
+    u, v = WRIST_PX
+    depth[v - 4:v + 5, u - 8:u + 5] = wrist_skin_m  # what the camera sees at the wrist
+    for ku, kv in KNUCKLE_PX.values():
+        depth[kv - 2:kv + 3, ku - 2:ku + 3] = knuckle_skin_m
+    return depth
+
+
+def _wrist(depth: np.ndarray, hand: HandLandmarks | None) -> tuple[float, bool]:
+    m = measure_wrist(_frame(depth), WristDetection(WRIST_PX, 0.9, "right"), surface_offset_m=0.025, hand=hand)
+    assert m.p_camera is not None
+    return m.p_camera[2], m.hidden_by_hand
+
+
+def test_a_wrist_hidden_by_its_own_hand_takes_its_depth_from_the_knuckles() -> None:
+    """Fingers towards the camera: the palm (1.38 m) hides the wrist; the knuckles (1.40 m) are in view."""
+    knuckle_skin = WRIST_JOINT_M - 0.05 - 0.01
+    depth = _scene(wrist_skin_m=1.38, knuckle_skin_m=knuckle_skin)
+    assert wrist_depth_from_knuckles(depth, _hand()) == pytest.approx(WRIST_JOINT_M, abs=1e-6)
+    z, hidden = _wrist(depth, _hand())
+    assert hidden and z == pytest.approx(WRIST_JOINT_M, abs=1e-6)
+    # Without the hand's landmarks the palm's depth is taken for the wrist's: 5.5 cm too near.
+    z, hidden = _wrist(depth, None)
+    assert not hidden and z == pytest.approx(1.38 + 0.025, abs=1e-6)
+    z, hidden = _wrist(depth, _hand(world=False))
+    assert not hidden and z == pytest.approx(1.405, abs=1e-6)
+
+
+@pytest.mark.parametrize(("knuckle_skin_m", "case"), [
+    (WRIST_JOINT_M - 0.05 - 0.01, "wrist in view: the knuckles agree with it"),
+    (1.30, "the knuckles hidden behind the forearm: they read nearer, never a reason to move the wrist"),
+    (2.0, "the knuckles' pixels on the body behind: further than a hand can hide"),
+])
+def test_a_wrist_in_view_keeps_its_own_depth(knuckle_skin_m: float, case: str) -> None:
+    z, hidden = _wrist(_scene(wrist_skin_m=WRIST_JOINT_M - 0.025, knuckle_skin_m=knuckle_skin_m), _hand())
+    assert not hidden, case
+    assert z == pytest.approx(WRIST_JOINT_M, abs=1e-6), case
+
+
+def test_knuckles_without_valid_depth_say_nothing() -> None:
+    depth = _scene(wrist_skin_m=1.38, knuckle_skin_m=1.40)
+    for i in KNUCKLES[1:]:
+        u, v = KNUCKLE_PX[i]
+        depth[v - 2:v + 3, u - 2:u + 3] = np.nan
+    assert wrist_depth_from_knuckles(depth, _hand()) is None  # one knuckle is not enough
+    assert _wrist(depth, _hand()) == (pytest.approx(1.405, abs=1e-6), False)

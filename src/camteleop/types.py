@@ -260,6 +260,7 @@ class WristMeasurement:
         source: "pose" (MediaPipe Pose wrist) or "hand" (hand landmark 0).
         depth_m: Robust depth at the pixel, metres, or None if no valid depth there.
         p_camera: Back-projected wrist point in the camera frame (metres), or None without depth.
+        hidden_by_hand: The hand hid the wrist from the camera; ``p_camera`` comes from the knuckles' depth.
     """
 
     t_s: float
@@ -268,6 +269,7 @@ class WristMeasurement:
     source: str
     depth_m: float | None = None
     p_camera: tuple[float, float, float] | None = None
+    hidden_by_hand: bool = False
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,13 @@
 """Robust depth at a pixel and back-projection of the wrist to the camera frame.
 
 Invalid depth is reported as None, never replaced by a made-up value (the original used 0.3 m).
+
+A hand whose fingers point towards the camera hides its own wrist: the depth at the wrist pixel is then the
+palm's, several centimetres in front of the wrist. With the hand's landmarks, each knuckle that the camera sees
+tells where the wrist is too (its surface depth, half a knuckle, and the wrist's depth behind it from the
+hand's metric landmarks). Being hidden only ever makes a reading nearer, so when the knuckles put the wrist
+clearly further away than its own pixel does (by ``HIDDEN_WRIST_MIN_M`` to ``HIDDEN_WRIST_MAX_M``, a hand's
+length at most), the knuckles' reading is used.
 """
 
 from __future__ import annotations
@@ -13,11 +20,17 @@ from numpy.typing import NDArray
 
 from camteleop.errors import InvalidInputError
 from camteleop.perception.body import WristDetection
-from camteleop.types import RGBDFrame, WristMeasurement
+from camteleop.types import HandLandmarks, RGBDFrame, WristMeasurement
 
 log = logging.getLogger(__name__)
 
 WRIST_SOURCES = ("pose", "hand")
+#: MediaPipe hand landmarks of the index, middle, ring and little finger knuckles (MCP joints).
+KNUCKLES = (5, 9, 13, 17)
+#: From a knuckle's skin, as the camera sees it, to the joint the landmark marks (half a knuckle), metres.
+KNUCKLE_SURFACE_OFFSET_M = 0.01
+#: The knuckles put the wrist this much further away than its own pixel: the hand hides the wrist, metres.
+HIDDEN_WRIST_MIN_M, HIDDEN_WRIST_MAX_M = 0.02, 0.08
 
 
 def _check_range(window_px: int, min_m: float, max_m: float) -> None:
@@ -79,8 +92,29 @@ def sample_depth(depth_m: NDArray[np.floating], u_px: float, v_px: float, window
     return 0.5 * (float(values[mid - 1]) + float(values[mid]))
 
 
+def wrist_depth_from_knuckles(depth_m: NDArray[np.floating], hand: HandLandmarks, window_px: int = 5,
+                              min_m: float = 0.2, max_m: float = 6.0) -> float | None:
+    """The wrist joint's depth as the knuckles put it: the median over the knuckles with valid depth.
+
+    Each knuckle gives its surface depth, plus ``KNUCKLE_SURFACE_OFFSET_M``, plus how far the wrist lies behind
+    it in the hand's metric landmarks (camera-aligned, as MediaPipe's world landmarks). None without metric
+    landmarks or image size, or with fewer than two knuckles on valid depth.
+    """
+    if hand.world_m is None or hand.image_size is None:
+        return None
+    px = hand.pixels()
+    z = hand.world_m[:, 2]
+    implied = []
+    for i in KNUCKLES:
+        d = sample_depth(depth_m, px[i, 0], px[i, 1], window_px, min_m, max_m)
+        if d is not None:
+            implied.append(d + KNUCKLE_SURFACE_OFFSET_M + (z[0] - z[i]))
+    return float(np.median(implied)) if len(implied) >= 2 else None
+
+
 def measure_wrist(frame: RGBDFrame, detection: WristDetection, window_px: int = 5, min_m: float = 0.2,
-                  max_m: float = 6.0, source: str = "pose", surface_offset_m: float = 0.0) -> WristMeasurement:
+                  max_m: float = 6.0, source: str = "pose", surface_offset_m: float = 0.0,
+                  hand: HandLandmarks | None = None) -> WristMeasurement:
     """The wrist measurement of one frame: pixel, robust depth and the back-projected camera-frame point.
 
     Args:
@@ -92,6 +126,7 @@ def measure_wrist(frame: RGBDFrame, detection: WristDetection, window_px: int = 
         source: Which tracker found the wrist: "pose" or "hand".
         surface_offset_m: Added to the measured depth before back-projection: the distance from the skin the
             camera sees to the wrist joint the tracker reports (``depth_m`` stays the raw reading).
+        hand: This wrist's hand, if tracked: its knuckles correct a wrist the hand hides (module docstring).
 
     Returns:
         The measurement; ``depth_m`` and ``p_camera`` are None when the frame has no depth image or no valid
@@ -109,12 +144,18 @@ def measure_wrist(frame: RGBDFrame, detection: WristDetection, window_px: int = 
         depth = sample_depth(frame.depth_m, u_px, v_px, window_px, min_m, max_m)
     else:
         _check_range(window_px, min_m, max_m)
+    hidden = False
     if depth is not None:
         # The sensor sees the skin; the wrist joint lies about half the wrist's thickness behind it.
-        x, y, z = frame.intrinsics.deproject(u_px, v_px, depth + surface_offset_m)
+        z_joint = depth + surface_offset_m
+        if hand is not None and frame.depth_m is not None:
+            z_knuckles = wrist_depth_from_knuckles(frame.depth_m, hand, window_px, min_m, max_m)
+            if z_knuckles is not None and HIDDEN_WRIST_MIN_M < z_knuckles - z_joint < HIDDEN_WRIST_MAX_M:
+                z_joint, hidden = z_knuckles, True
+        x, y, z = frame.intrinsics.deproject(u_px, v_px, z_joint)
         p_camera = (float(x), float(y), float(z))
     return WristMeasurement(t_s=frame.t_s, uv_px=(float(u_px), float(v_px)), visibility=detection.visibility,
-                            source=source, depth_m=depth, p_camera=p_camera)
+                            source=source, depth_m=depth, p_camera=p_camera, hidden_by_hand=hidden)
 
 
-__all__ = ["WRIST_SOURCES", "measure_wrist", "sample_depth"]
+__all__ = ["WRIST_SOURCES", "measure_wrist", "sample_depth", "wrist_depth_from_knuckles"]

@@ -9,6 +9,7 @@ becomes a flag and a None, never a made-up value.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from types import TracebackType
@@ -37,8 +38,21 @@ from camteleop.types import (
 log = logging.getLogger(__name__)
 
 
+#: The hand belongs to the tracked wrist when its wrist landmark is this close to it, share of the image width.
+SAME_WRIST_WIDTH_SHARE = 0.05
+
+
 def _tuple3(p: np.ndarray | None) -> tuple[float, float, float] | None:
     return None if p is None else (float(p[0]), float(p[1]), float(p[2]))
+
+
+def _same_wrist(hand: HandLandmarks | None, detection: WristDetection) -> bool:
+    """Whether ``hand`` is the hand at the detected wrist (its knuckles may then correct the wrist's depth)."""
+    if hand is None or hand.image_size is None:
+        return False
+    u, v = hand.pixels()[0]
+    du, dv = u - detection.uv_px[0], v - detection.uv_px[1]
+    return bool(math.hypot(du, dv) <= SAME_WRIST_WIDTH_SHARE * hand.image_size[0])
 
 
 class PerceptionPipeline:
@@ -109,7 +123,8 @@ class PerceptionPipeline:
             detection = WristDetection((float(u), float(v)), float(hand.score), t.side)
         if detection is not None:
             wrist = measure_wrist(frame, detection, t.depth_window_px, t.depth_min_m, t.depth_max_m,
-                                  source=t.wrist_source, surface_offset_m=t.wrist_surface_offset_m)
+                                  source=t.wrist_source, surface_offset_m=t.wrist_surface_offset_m,
+                                  hand=hand if _same_wrist(hand, detection) else None)
         p_marker = None
         if wrist is not None and wrist.p_camera is not None and self._marker_T_camera is not None:
             p_marker = self._marker_T_camera.apply(np.asarray(wrist.p_camera))
