@@ -235,3 +235,13 @@ def test_knuckles_without_valid_depth_say_nothing() -> None:
         depth[v - 2:v + 3, u - 2:u + 3] = np.nan
     assert wrist_depth_from_knuckles(depth, _hand()) is None  # one knuckle is not enough
     assert _wrist(depth, _hand()) == (pytest.approx(1.405, abs=1e-6), False)
+
+
+def test_only_the_hand_at_the_tracked_wrist_corrects_it() -> None:
+    from camteleop.perception.pipeline import _same_wrist
+
+    hand = _hand()  # its wrist landmark at WRIST_PX, in a 64 px wide image: within 3.2 px counts
+    u, v = WRIST_PX
+    assert _same_wrist(hand, WristDetection((u + 2.0, v - 1.0), 0.9, "right"))
+    assert not _same_wrist(hand, WristDetection((u + 10.0, v), 0.9, "right"))  # the other arm's wrist
+    assert not _same_wrist(None, WristDetection((u, v), 0.9, "right"))
