@@ -17,7 +17,7 @@ from camteleop.perception.gestures import GeometricGestureClassifier
 from camteleop.perception.orientation import palm_orientation
 from camteleop.types import Gesture, HandLandmarks
 from camteleop.virtual.hand_model import GESTURE_DIGITS, gesture_landmarks_m
-from camteleop.virtual.operator import CheckHeld, MoveTo, OperatorView, Release, Show, VirtualOperator
+from camteleop.virtual.operator import CheckHeld, MoveTo, OperatorView, Show, VirtualOperator
 from camteleop.virtual.script import Keyframe, OperatorScript, demo_script, minimum_jerk
 from camteleop.virtual.trackers import ScriptedBodyTracker, ScriptedHandTracker, TrackerNoise
 
@@ -266,46 +266,3 @@ def test_a_robot_lagging_behind_a_slow_descent_has_not_landed() -> None:
         t += dt
     assert labels == ["just above", "down", "fist", "done"]
     assert 0.03 < behind_m < 0.04  # a real lag, just below LANDED_M
-
-
-
-@pytest.mark.parametrize(("opens_after_s", "expected"), [
-    (0.3, ["lower", "release", "out", "done"]),  # the jaw opened: straight out of the box
-    (1e9, ["lower", "release", "nudge", "release again", "out", "done"]),  # by a wall: move, try again
-    (None, ["lower", "release", "out", "done"]),  # a backend that shows no jaw is trusted
-])
-def test_operator_waits_for_the_jaw_to_open_before_lifting(opens_after_s: float | None, expected: list[str]) -> None:
-    robot = _Robot()
-    robot.hand = np.array([0.35, -0.55, -0.3])
-    clock = {"t": 0.0, "release": None}
-
-    def view() -> OperatorView:
-        jaw = None
-        if opens_after_s is not None:
-            started = clock["release"]
-            jaw = 1.0 if started is not None and clock["t"] - started >= opens_after_s else 0.0
-        return OperatorView(Pose(translation=robot.hand), holding=jaw is None or jaw < 0.8, gripper_open_fraction=jaw)
-
-    phases = [MoveTo(robot.hand.copy(), 0.0, Gesture.FIST, "lower", hold_s=0.2),
-              Release(Gesture.OPEN_PALM, 1.0, "release", skip=2),
-              MoveTo(robot.hand + np.array([0.03, 0.0, 0.0]), 0.0, Gesture.OPEN_PALM, "nudge", correct=False),
-              Release(Gesture.OPEN_PALM, 0.5, "release again", timeout_s=3.0),
-              MoveTo(robot.hand + np.array([0.0, 0.0, 0.3]), 0.0, Gesture.OPEN_PALM, "out", correct=False)]
-    operator = VirtualOperator(phases, ControlConfig(), view)
-    labels: list[str] = []
-    release_s = 0.0
-    while clock["t"] < 60.0 and not operator.done:
-        operator.at(clock["t"])
-        label = operator.phase.label if operator.phase is not None else "done"
-        if not labels or labels[-1] != label:
-            if labels and labels[-1] == "release":
-                release_s = clock["t"] - clock["release"]
-            if label == "release":
-                clock["release"] = clock["t"]
-            labels.append(label)
-        if isinstance(operator.phase, MoveTo):
-            robot.hand = np.asarray(operator.phase.p_body, float).copy()
-        clock["t"] += 1 / 30
-    assert labels == expected
-    # It shows the open palm at least its second; a jaw that stays shut, 2.5 s before the hand moves.
-    assert 1.0 <= release_s < (2.6 if opens_after_s == 1e9 else 1.1)

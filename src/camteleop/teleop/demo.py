@@ -113,8 +113,7 @@ def run_mode(cfg: Config, mode: str, scenario: str, seed: int, video_dir: Path |
             state = safety.robot_state or robot.state()
             # A person sees the objects and whether the gripper holds one (and aims again when a grasp slipped).
             return OperatorView(state.body_T_hand, autonomy.routine.running, controller.mode, state.holding,
-                                {name: robot.object_pose(name).translation for name in objects},
-                                state.gripper_open_fraction)
+                                {name: robot.object_pose(name).translation for name in objects})
 
         operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode}")
         source = SyntheticSource(cfg.camera, operator, seed=seed)

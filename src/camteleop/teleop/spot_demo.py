@@ -165,8 +165,7 @@ def run_spot_mode(cfg: Config, mode: str, scenario: str, seed: int, max_time_s: 
         def view() -> OperatorView:
             # Runs on the camera thread: the safety layer's last state, never a robot read of its own.
             state = safety.robot_state or initial
-            return OperatorView(state.body_T_hand, autonomy.routine.running, controller.mode, state.holding,
-                                gripper_open_fraction=state.gripper_open_fraction)
+            return OperatorView(state.body_T_hand, autonomy.routine.running, controller.mode, state.holding)
 
         operator = VirtualOperator(phases, cfg.control, view, name=f"{scenario}/{mode} on Spot")
         source = SyntheticSource(cfg.camera, operator, seed=seed)

@@ -17,7 +17,7 @@ from camteleop.config import GraspConfig
 from camteleop.robots.scenes import SceneSpec
 from camteleop.robots.spot_model import BODY_HEIGHT_M
 from camteleop.types import ControlMode, Gesture
-from camteleop.virtual.operator import CheckHeld, FollowRobot, MoveTo, Phase, Release, Show
+from camteleop.virtual.operator import CheckHeld, FollowRobot, MoveTo, Phase, Show
 
 #: Where the operator holds the gripper between tasks (body frame, metres).
 HOME_BODY_M = np.array([0.62, 0.0, 0.30])
@@ -32,8 +32,6 @@ RELEASE_GAP_M = -0.005
 #: walls: it swings away from the shoulder, towards the box's far (right) wall, and its pads pass within 1 cm
 #: of the front wall from 8 cm off centre (the swing clears the walls by at least 3 cm at these places).
 BOX_SLOTS_M = ((0.05, 0.05), (-0.07, 0.06))
-#: How far a person moves the hand towards the box's centre when the jaw does not open by a wall, metres.
-ROOM_NUDGE_M = 0.03
 #: Room a person leaves between the fixed jaw and the object when aiming by hand (the routine leaves
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
 #: neck stops on it; with 2 cm beside the can the closing jaw pushed the can that far, the arm yielded up and
@@ -87,8 +85,6 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
     via = np.array([0.5 * (p_grasp[0] + box[0]) - 0.05, 0.5 * (p_grasp[1] + box[1]), CARRY_HEIGHT_M])
     above_box = np.array([box[0], box[1], CARRY_HEIGHT_M])
     release = np.array([box[0], box[1], box[2] + hand_above_bottom + RELEASE_GAP_M])
-    to_centre = np.array([floor[0] - box[0], floor[1] - box[1], 0.0])
-    nudged = release + ROOM_NUDGE_M * to_centre / max(float(np.linalg.norm(to_centre)), 1e-9)
     return [
         MoveTo(up, yaw_from, gesture, "lift", speed_mps=0.3, hold_s=0.2, correct=False, reach_m=REACH_M),
         CheckHeld(gesture, 0.3, f"did the {name} come up?", back=retry_back + 1),
@@ -97,10 +93,7 @@ def _carry_to_box(scene: SceneSpec, name: str, p_grasp: np.ndarray, yaw_from: fl
                reach_m=REACH_M),
         Show(G.NONE, 0.5, "hand out of view while carrying (the gripper must stay closed)"),
         MoveTo(release, shoulder_yaw_rad(box), gesture, "lower into the box", speed_mps=0.25, hold_s=0.4),
-        Release(G.OPEN_PALM, 1.0, "release", skip=2),
-        MoveTo(nudged, shoulder_yaw_rad(box), G.OPEN_PALM, "towards the box's centre: room for the jaw",
-               speed_mps=0.1, hold_s=0.2, correct=False),
-        Release(G.OPEN_PALM, 0.5, "release again", timeout_s=3.0),
+        Show(G.OPEN_PALM, 1.0, "release"),
         MoveTo(above_box, shoulder_yaw_rad(box), G.OPEN_PALM, "out of the box", speed_mps=0.4, hold_s=0.2,
                correct=False),
     ]

@@ -31,8 +31,7 @@ class OperatorView:
     """What the operator can see: the robot's hand pose, whether the grasp routine runs, the mode shown, ...
 
     ``mode`` is the control mode the operator's display shows, ``holding`` whether the gripper visibly holds
-    something, ``objects_p_body`` where the objects stand (base centres, body frame), ``gripper_open_fraction``
-    how far the jaw is open (0 closed, 1 open); None: not seen.
+    something, ``objects_p_body`` where the objects stand (base centres, body frame); None: not seen.
     """
 
     body_T_hand: Pose
@@ -40,7 +39,6 @@ class OperatorView:
     mode: ControlMode | None = None
     holding: bool | None = None
     objects_p_body: Mapping[str, FloatArray] | None = None
-    gripper_open_fraction: float | None = None
 
 
 class Phase(abc.ABC):
@@ -212,38 +210,6 @@ class CheckHeld(Show):
         self.tries -= 1
         log.info("virtual operator: the grasp slipped; trying again (%d more tries)", self.tries)
         return -self.back
-
-
-#: The operator sees the jaw open from this opening on (0 closed, 1 open).
-JAW_SEEN_OPEN = 0.8
-
-
-@dataclass
-class Release(Show):
-    """Show the open palm until the jaw visibly opens (at most ``timeout_s``); then skip the next ``skip`` phases.
-
-    A jaw that stays shut (the safety layer refuses a swing with no room by a wall) makes a person move the hand a
-    little before lifting it: the ``skip`` phases after this one do that; lifted with the jaw still shut, the
-    jaw would open on the way up and catch the object. A backend that shows no jaw (None) is trusted.
-    """
-
-    skip: int = 0
-    timeout_s: float = 2.5
-
-    def finished(self, elapsed_s: float, view: OperatorView) -> bool:
-        """See :meth:`Phase.finished`."""
-        return elapsed_s >= self.duration_s and (self._opened(view) or elapsed_s >= self.timeout_s)
-
-    def next_step(self, view: OperatorView) -> int:
-        """See :meth:`Phase.next_step`."""
-        if self._opened(view):
-            return 1 + self.skip
-        log.info("virtual operator: %s: the jaw has not opened; moving the hand", self.label)
-        return 1
-
-    @staticmethod
-    def _opened(view: OperatorView) -> bool:
-        return view.gripper_open_fraction is None or view.gripper_open_fraction >= JAW_SEEN_OPEN
 
 
 @dataclass
