@@ -5,9 +5,10 @@ Invalid depth is reported as None, never replaced by a made-up value (the origin
 A hand whose fingers point towards the camera hides its own wrist: the depth at the wrist pixel is then the
 palm's, several centimetres in front of the wrist. With the hand's landmarks, each knuckle that the camera sees
 tells where the wrist is too (its surface depth, half a knuckle, and the wrist's depth behind it from the
-hand's metric landmarks). Being hidden only ever makes a reading nearer, so when the knuckles put the wrist
-clearly further away than its own pixel does (by ``HIDDEN_WRIST_MIN_M`` to ``HIDDEN_WRIST_MAX_M``, a hand's
-length at most), the knuckles' reading is used.
+hand's metric landmarks, whose z grows away from the camera as MediaPipe's). Being hidden only ever makes a
+reading nearer, so when the knuckles put the wrist clearly further away than its own pixel does (by
+``HIDDEN_WRIST_MIN_M`` to ``HIDDEN_WRIST_MAX_M``: less is noise, more is the body behind the knuckles' pixels
+rather than a palm in front of the wrist), the knuckles' reading is used.
 """
 
 from __future__ import annotations
