@@ -23,8 +23,10 @@ class _SafetyRecorder:
         self.allowed = list(names)
 
 
-def _sync(policy: Autonomy, safety: _SafetyRecorder, bottle_m, hand_m, held: str | None = None) -> list[str]:
-    poses = {"bottle": Pose(translation=np.asarray(bottle_m, float)),
+def _sync(policy: Autonomy, safety: _SafetyRecorder, bottle_m, hand_m, held: str | None = None,
+          bottle_rotation: np.ndarray | None = None) -> list[str]:
+    rotation = np.eye(3) if bottle_rotation is None else bottle_rotation
+    poses = {"bottle": Pose(rotation, np.asarray(bottle_m, float)),
              "can": Pose(translation=np.array([0.7, 0.2, -0.12]))}
     policy._sync_objects(safety, poses, held, None, Pose(translation=np.asarray(hand_m, float)))  # type: ignore[arg-type]
     return safety.allowed
@@ -46,3 +48,22 @@ def test_a_released_object_stays_allowed_until_the_hand_leaves_it_and_while_it_h
         assert _sync(policy, safety, bottle + dz * up, hand + dz * up) == ["bottle"]
     # The other object never became allowed (the hand was never over it).
     assert "can" not in safety.allowed
+
+
+
+def test_a_bottle_that_swings_while_it_hangs_on_the_jaws_stays_allowed() -> None:
+    """Hanging by its neck from the open jaw, the bottle tips 80 degrees about the neck: its base swings 25 cm."""
+    from camteleop.geometry import rotation_from_rotvec
+
+    policy, safety = Autonomy(Config()), _SafetyRecorder()
+    base = np.array([0.33, -0.53, -0.5])
+    neck = np.array([0.0, 0.0, 0.2])  # in the bottle's frame, where the jaw holds it
+    hand = base + neck
+    assert _sync(policy, safety, base, hand, held="bottle") == ["bottle"]
+    for tilt_deg in np.linspace(0.0, 80.0, 9):
+        r = rotation_from_rotvec(np.array([np.radians(tilt_deg), 0.0, 0.0]))
+        swung_base = hand - r @ neck  # the neck stays at the jaw
+        assert _sync(policy, safety, swung_base, hand, bottle_rotation=r) == ["bottle"], tilt_deg
+    # The hand leaves the neck (in the bottle's frame): no longer allowed.
+    assert _sync(policy, safety, swung_base, hand + np.array([0.0, 0.0, 1.1 * RELEASE_CLEAR_M]),
+                 bottle_rotation=r) == []

@@ -36,7 +36,8 @@ from camteleop.types import ArmCommand, CommandSource, ControlMode, OperatorObse
 
 log = logging.getLogger(__name__)
 
-#: An allowed object stays allowed until the hand has moved this far relative to it since it last qualified, metres.
+#: An allowed object stays allowed until the hand has moved this far relative to it (in the object's own frame)
+#: since it last qualified, metres.
 RELEASE_CLEAR_M = 0.15
 
 
@@ -80,7 +81,7 @@ class Autonomy:
         self.selector = TargetSelector(cfg.detection)
         self.estimates: list[ObjectEstimate] = []
         self._allowed: set[str] = set()
-        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> hand minus object when it last qualified
+        self._sticky: dict[str, np.ndarray] = {}  # allowed object -> the hand in its frame when it last qualified
         self.target: ObjectEstimate | None = None
 
     def observe(self, now_s: float, body_T_hand: Pose) -> None:
@@ -135,12 +136,13 @@ class Autonomy:
             # An object stays allowed until the hand has moved RELEASE_CLEAR_M relative to it since it last
             # qualified: a released (or toppled) object is still between the jaws until the hand has backed off,
             # and one that hangs on the open jaws moves with the hand (as an obstacle the collision avoidance
-            # would push the arm away from it for ever, dragging it along).
+            # would push the arm away from it for ever, dragging it along). Measured in the object's frame: a
+            # bottle hanging by its neck swings about the jaw, its base moves, the jaw stays at its neck.
             for name in allowed:
                 if name in poses:
-                    self._sticky[name] = p - poses[name].translation
-            for name, offset in list(self._sticky.items()):
-                if name in poses and float(np.linalg.norm(p - poses[name].translation - offset)) < RELEASE_CLEAR_M:
+                    self._sticky[name] = poses[name].inverse().apply(p)
+            for name, p_object in list(self._sticky.items()):
+                if name in poses and float(np.linalg.norm(poses[name].inverse().apply(p) - p_object)) < RELEASE_CLEAR_M:
                     allowed.add(name)
                 else:
                     del self._sticky[name]
