@@ -142,6 +142,8 @@ class Autonomy:
                 if name in poses:
                     self._sticky[name] = poses[name].inverse().apply(p)
             for name, p_object in list(self._sticky.items()):
+                if name in allowed:
+                    continue  # it qualified this tick: its offset was just taken
                 if name in poses and float(np.linalg.norm(poses[name].inverse().apply(p) - p_object)) < RELEASE_CLEAR_M:
                     allowed.add(name)
                 else:
