@@ -245,6 +245,21 @@ def test_stop_holds_the_current_pose(fresh):
     assert np.abs(moved).max() < 0.1  # it was moving at up to ~2 rad/s; it stops within a few cm
 
 
+@pytest.mark.parametrize("start, goal", [(1.0, 0.0), (0.0, 1.0)])
+def test_the_jaw_swings_at_a_grippers_pace(fresh, start, goal):
+    # A jaw that slams shut knocks a bottle over by its neck; one that flies open kicks what it lets go.
+    fresh.set_arm_qpos(READY_Q_RAD, start)
+    fresh.command(SafeCommand(READY_Q_RAD, goal, fresh.time_s))
+    angles = []
+    for _ in range(150):  # 1.5 s in 10 ms ticks
+        fresh.advance(0.01)
+        angles.append(jaw_angle_from_fraction(fresh.state().gripper_open_fraction))
+    speed = np.abs(np.diff(angles)) / 0.01
+    assert speed.max() < 3.5  # rad/s
+    arrived = np.flatnonzero(np.abs(np.array(angles) - jaw_angle_from_fraction(goal)) < 0.05)
+    assert arrived.size and 0.4 <= (arrived[0] + 1) * 0.01 <= 1.0  # the whole stroke in 0.4-1.0 s
+
+
 def test_gripper_fraction_maps_to_the_jaw_range():
     assert jaw_angle_from_fraction(1.0) == pytest.approx(-1.5708)
     assert jaw_angle_from_fraction(0.0) == 0.0

@@ -88,7 +88,10 @@ ARM_ARMATURE: tuple[float, ...] = (0.1, 0.1, 0.1, 0.02, 0.02, 0.02)
 #: JAW_GRIP_TORQUE_NM (about 60-90 N between the jaws; the joint's hardware limit stays 15.3 N m).
 JAW_KP = 20.0
 JAW_GRIP_TORQUE_NM = 5.5
-JAW_DAMPING = 1.0
+#: Jaw joint damping, N m s / rad. With the torque cap it sets the jaw's pace: at most JAW_GRIP_TORQUE_NM /
+#: JAW_DAMPING = 2.75 rad/s, the whole stroke in about 0.65 s. At 1.0 the jaw slammed shut in 0.3 s (5.5 rad/s, its
+#: tip at 0.5 m/s) and knocked a bottle over by its neck, and flew open against what it let go.
+JAW_DAMPING = 2.0
 JAW_ARMATURE = 0.002
 
 #: Hand camera: vertical field of view (the RGB sensor is 60.2 x 46.4 deg; 4:3 images give about 59.5 deg).

@@ -36,8 +36,10 @@ BOX_SLOTS_M = ((0.05, 0.05), (-0.07, 0.06))
 #: ``grasp.jaw_clearance_m``): the mapped wrist wavers by a centimetre or two, and a jaw set down on a thin
 #: neck stops on it; with 2 cm beside the can the closing jaw pushed the can that far, the arm yielded up and
 #: away by 3-4 cm instead of the can sliding, and the jaws held only its rim (it slipped out on the lift).
+#: A thin neck gets more room. With 3.5 cm the opened jaw first met the neck's top edge (it does at any room)
+#: and wedged on it for most of its stroke: the hand was levered 4 cm up, and the jaws held the rim only.
 MANUAL_JAW_CLEARANCE_M = 0.012
-THIN_M, THIN_JAW_CLEARANCE_M = 0.05, 0.035  # objects narrower than THIN_M get THIN_JAW_CLEARANCE_M
+THIN_M, THIN_JAW_CLEARANCE_M = 0.05, 0.02  # objects narrower than THIN_M get THIN_JAW_CLEARANCE_M
 #: A person waits for the robot's hand to come this close to where the wrist sent it before the next step of a
 #: carry (the lift before going sideways, above the box before lowering), metres.
 REACH_M = 0.04
