@@ -336,7 +336,7 @@ def test_gripper_never_changes_on_rejected_or_missing_commands(layer: SafetyLaye
     # Somewhere free, the same request is honoured (so the refusals above were not a broken gripper path).
     robot.reset(READY_Q_RAD, 0.0)
     layer.resync()
-    d = run.ticks(40, lambda t: ArmCommand(t, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL))
+    d = run.ticks(80, lambda t: ArmCommand(t, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL))  # stroke 0.65 s
     assert not d.rejected and robot.state().gripper_open_fraction > 0.9
 
 

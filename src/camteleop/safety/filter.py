@@ -80,6 +80,12 @@ PLAN_MIN_SCALE = 0.5
 SPEED_SLACK = 1.02
 #: Planned paths keep the IK's collision margins less this, metres.
 PLAN_SLACK_M = 0.001
+#: ... and this much more away from their start and goal, where the arm moves fast: servos that lag by different
+#: times cut the corners of the checked path (the simulated arm passed 15 mm from a can that a path kept 19.6 mm
+#: from), metres. Near the ends (PLAN_ENDPOINT_RAD on every joint) the arm moves slowly, and the start may be at
+#: the IK's margin.
+PLAN_LAG_ALLOWANCE_M = 0.005
+PLAN_ENDPOINT_RAD = 0.15
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,7 +340,12 @@ class SafetyLayer:
             self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M,
             self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M,
             report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
-        self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed)
+        self.plan_interior_checker = CollisionChecker(
+            self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M + PLAN_LAG_ALLOWANCE_M,
+            self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M + PLAN_LAG_ALLOWANCE_M,
+            report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
+        self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed,
+                                    interior_checker=self.plan_interior_checker, endpoint_rad=PLAN_ENDPOINT_RAD)
         # The joints about to be sent are checked on the IK's model when the checker can judge its contacts:
         # the same check at the same margins, and the next IK step from those joints reuses the contacts.
         self._evaluate = self.ik.evaluate if self.checker.can_judge(self.ik.collision) else None
@@ -357,13 +368,13 @@ class SafetyLayer:
 
     def set_object_pose(self, name: str, body_T_object: Pose) -> None:
         """Tell the collision models where an object is now (body frame)."""
-        for model in (self.ik, self.checker, self.plan_checker):
+        for model in (self.ik, self.checker, self.plan_checker, self.plan_interior_checker):
             model.set_object_pose(name, body_T_object)
 
     def set_allowed_contacts(self, object_names: Iterable[str]) -> None:
         """Objects the arm may touch: the grasp target while grasping, the held object (others stay obstacles)."""
         names = tuple(object_names)
-        for model in (self.ik, self.checker, self.plan_checker):
+        for model in (self.ik, self.checker, self.plan_checker, self.plan_interior_checker):
             model.set_excluded_objects(names)
         log.debug("safety: contacts allowed with %s", list(names) or "nothing")
 

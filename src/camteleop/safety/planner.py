@@ -158,10 +158,17 @@ class JointPlanner:
         checker: The collision checker (its margin decides validity).
         config: Safety settings (timeout, resolution, speed and acceleration limits).
         seed: OMPL's random seed (set once per process, before the first plan), for reproducible runs.
+        interior_checker: Decides validity away from the start and the goal (more than ``endpoint_rad`` from both
+            on some joint), where the arm moves fast: a larger margin there covers the servos' lag, which cuts
+            the corners of a path. None: ``checker`` everywhere.
+        endpoint_rad: How far from the start and the goal ``checker`` still decides, radians (largest joint).
     """
 
-    def __init__(self, checker: CollisionChecker, config: SafetyConfig | None = None, seed: int | None = None) -> None:
+    def __init__(self, checker: CollisionChecker, config: SafetyConfig | None = None, seed: int | None = None,
+                 interior_checker: CollisionChecker | None = None, endpoint_rad: float = 0.15) -> None:
         self.checker = checker
+        self.interior_checker = interior_checker
+        self.endpoint_rad = float(endpoint_rad)
         self.config = config if config is not None else SafetyConfig()
         _, _, ou = _import_ompl()
         ou.setLogLevel(ou.LogLevel.LOG_WARN)
@@ -185,13 +192,12 @@ class JointPlanner:
             bounds.setHigh(i, float(self.upper_rad[i]))
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
-        is_valid = self.checker.is_valid
         buffer = np.zeros(NUM_ARM_JOINTS)
 
         def valid(state: Any) -> bool:
             for i in range(NUM_ARM_JOINTS):
                 buffer[i] = state[i]
-            return is_valid(buffer, jaw_open_fraction)
+            return self._checker_at(buffer, start, goal).is_valid(buffer, jaw_open_fraction)
 
         setup.setStateValidityChecker(valid)
         info = setup.getSpaceInformation()
@@ -214,13 +220,33 @@ class JointPlanner:
         return [np.array([path.getState(k)[i] for i in range(NUM_ARM_JOINTS)])
                 for k in range(path.getStateCount())]
 
+    def _checker_at(self, q: NDArray[np.float64], start: NDArray[np.float64],
+                    goal: NDArray[np.float64]) -> CollisionChecker:
+        """The checker that decides at ``q``: ours near the start and the goal, the interior one between."""
+        if self.interior_checker is None or min(float(np.abs(q - start).max()),
+                                                float(np.abs(q - goal).max())) <= self.endpoint_rad:
+            return self.checker
+        return self.interior_checker
+
     def _dense_check(self, waypoints: list[NDArray[np.float64]], jaw_open_fraction: float) -> tuple[bool, float, str]:
+        if self.interior_checker is None:
+            worst = self.checker.report_distance_m
+            for a, b in itertools.pairwise(waypoints):
+                report = self.checker.check_segment(a, b, jaw_open_fraction, max_step_rad=self.check_step_rad)
+                if not report.ok:
+                    return False, report.min_distance_m, report.reason
+                worst = min(worst, report.min_distance_m)
+            return True, worst, ""
+        start, goal = waypoints[0], waypoints[-1]
         worst = self.checker.report_distance_m
-        for a, b in itertools.pairwise(waypoints):
-            report = self.checker.check_segment(a, b, jaw_open_fraction, max_step_rad=self.check_step_rad)
-            if not report.ok:
-                return False, report.min_distance_m, report.reason
-            worst = min(worst, report.min_distance_m)
+        for k, (a, b) in enumerate(itertools.pairwise(waypoints)):
+            n = max(1, math.ceil(float(np.max(np.abs(b - a))) / self.check_step_rad))
+            for j in range(0 if k == 0 else 1, n + 1):
+                q = a + (b - a) * (j / n)
+                report = self._checker_at(q, start, goal).check(q, jaw_open_fraction)
+                if not report.ok:
+                    return False, report.min_distance_m, report.reason
+                worst = min(worst, report.min_distance_m)
         return True, worst, ""
 
     def plan(self, q_start_rad: ArrayLike, q_goal_rad: ArrayLike, jaw_open_fraction: float) -> PlanResult:
