@@ -3,8 +3,10 @@
 Used for large displacements (re-engagement after a loss, the grasp routine): the path is collision-free at the
 checker's margin, validity-checked by OMPL at ``plan_resolution`` of the space's extent, shortcut, then timed
 with a trapezoidal velocity profile per straight segment (the arm stops at each waypoint, so the executed
-motion is exactly the checked straight segments) within every joint's speed and acceleration limits, and
+motion commanded is exactly the checked straight segments) within every joint's speed and acceleration limits, and
 checked again densely before it is handed out. A straight start-goal segment that is already free skips OMPL.
+An optional second checker with a larger margin decides away from the start and the goal, where the arm moves
+fast and its servos' lag cuts the path's corners.
 """
 
 from __future__ import annotations
@@ -229,19 +231,12 @@ class JointPlanner:
         return self.interior_checker
 
     def _dense_check(self, waypoints: list[NDArray[np.float64]], jaw_open_fraction: float) -> tuple[bool, float, str]:
-        if self.interior_checker is None:
-            worst = self.checker.report_distance_m
-            for a, b in itertools.pairwise(waypoints):
-                report = self.checker.check_segment(a, b, jaw_open_fraction, max_step_rad=self.check_step_rad)
-                if not report.ok:
-                    return False, report.min_distance_m, report.reason
-                worst = min(worst, report.min_distance_m)
-            return True, worst, ""
+        """Check every segment at ``check_step_rad``, each sample by :meth:`_checker_at` (the start apart)."""
         start, goal = waypoints[0], waypoints[-1]
         worst = self.checker.report_distance_m
-        for k, (a, b) in enumerate(itertools.pairwise(waypoints)):
+        for a, b in itertools.pairwise(waypoints):
             n = max(1, math.ceil(float(np.max(np.abs(b - a))) / self.check_step_rad))
-            for j in range(0 if k == 0 else 1, n + 1):
+            for j in range(1, n + 1):
                 q = a + (b - a) * (j / n)
                 report = self._checker_at(q, start, goal).check(q, jaw_open_fraction)
                 if not report.ok:
