@@ -2,8 +2,8 @@
 
 Used for large displacements (re-engagement after a loss, the grasp routine): the path is collision-free at the
 checker's margin, validity-checked by OMPL at ``plan_resolution`` of the space's extent, shortcut, then timed
-with a trapezoidal velocity profile per straight segment (the arm stops at each waypoint, so the executed
-motion commanded is exactly the checked straight segments) within every joint's speed and acceleration limits, and
+with a trapezoidal velocity profile per straight segment (the arm stops at each waypoint, so the commanded
+motion is exactly the checked straight segments) within every joint's speed and acceleration limits, and
 checked again densely before it is handed out. A straight start-goal segment that is already free skips OMPL.
 An optional second checker with a larger margin decides away from the start and the goal, where the arm moves
 fast and its servos' lag cuts the path's corners.
