@@ -22,7 +22,7 @@ from camteleop.robots.spot_model import BODY_HEIGHT_M
 pytest.importorskip("mujoco")
 pytest.importorskip("mink")
 from camteleop.safety.collision import CollisionModel
-from camteleop.safety.ik import LAG_GAIN, CollisionAwareIK, CollisionLimit, tracking_error
+from camteleop.safety.ik import CollisionAwareIK, CollisionLimit, tracking_error
 
 CFG = SafetyConfig()
 DT = 1.0 / CFG.rate_hz
@@ -345,8 +345,7 @@ def _reference_pair_minima(col: CollisionModel, data: object) -> tuple[dict[int,
 
 def test_lag_offsets_match_the_per_pair_reference(ik: CollisionAwareIK) -> None:
     """The measured arm's per-pair distances and the lag offsets (built with per-pair arrays) equal the reference:
-    per pair, LAG_GAIN times the command's closest contact minus the measured arm's where the measured arm is
-    closer, capped;
+    per pair, the command's closest contact minus the measured arm's where the measured arm is closer, capped;
     every contact of that pair gets the offset on its margin."""
     rng = np.random.default_rng(12)
     col, lim = ik.collision, ik.collision_limit
@@ -360,7 +359,7 @@ def test_lag_offsets_match_the_per_pair_reference(ik: CollisionAwareIK) -> None:
         ik._load(q, 0.0)
         lim.prepare(ik.configuration.data)
         command, rows = _reference_pair_minima(col, ik.configuration.data)
-        want = {key: min(LAG_GAIN * (d - measured[key]), lim.max_lag_offset_m) for key, d in command.items()
+        want = {key: min(d - measured[key], lim.max_lag_offset_m) for key, d in command.items()
                 if key in measured and measured[key] < d}
         assert lim.lag_offsets == want
         margins = [(lim.self_margin_m if col.pair_self.flat[key] else lim.margin_m) + want.get(key, 0.0)

@@ -141,10 +141,6 @@ def tracking_error(body_T_hand: Pose, body_T_target: Pose, mode: str) -> tuple[f
     return e_p, abs(math.atan2(y_target_in_hand[2], y_target_in_hand[1]))
 
 
-#: The measured arm's lag behind the command is added to a pair's margin this many times over: the lag is a tick
-#: old and still growing when the arm closes in (once, the arm came 2.06 mm inside the margin its command kept).
-LAG_GAIN = 1.5
-
 class CollisionLimit:
     """Collision avoidance as displacement bounds ``-d'(q) dq <= gain * (d - d_min)`` (see the module docstring).
 
@@ -302,7 +298,7 @@ class CollisionLimit:
             meas = self._measured_min[keys]
             closer = meas < command
             if closer.any():
-                offsets = np.where(closer, np.minimum(LAG_GAIN * (command - meas), self.max_lag_offset_m), 0.0)
+                offsets = np.where(closer, np.minimum(command - meas, self.max_lag_offset_m), 0.0)
                 margins = margins + offsets
                 self._lag = (keys[closer], offsets[closer])
         gap = dist - margins
@@ -790,7 +786,6 @@ class CollisionAwareIK:
 
 
 __all__ = [
-    "LAG_GAIN",
     "RT",
     "TRACKING_MODES",
     "AccelerationLimit",
