@@ -50,7 +50,6 @@ def test_a_released_object_stays_allowed_until_the_hand_leaves_it_and_while_it_h
     assert "can" not in safety.allowed
 
 
-
 def test_a_bottle_that_swings_while_it_hangs_on_the_jaws_stays_allowed() -> None:
     """Hanging by its neck from the open jaw, the bottle tips 80 degrees about the neck: its base swings 25 cm."""
     from camteleop.geometry import rotation_from_rotvec

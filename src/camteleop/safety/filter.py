@@ -336,14 +336,16 @@ class SafetyLayer:
                                         report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
         # Planned paths keep the IK's clearances (less a hair, so a start the IK left at its margin is valid);
         # the looser check margin only guards against what the IK's linearisation lets through.
-        self.plan_checker = CollisionChecker(
-            self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M,
-            self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M,
-            report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
-        self.plan_interior_checker = CollisionChecker(
-            self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M + PLAN_LAG_ALLOWANCE_M,
-            self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M + PLAN_LAG_ALLOWANCE_M,
-            report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
+        def plan_checker(extra_m: float) -> CollisionChecker:
+            return CollisionChecker(
+                self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M + extra_m,
+                self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M + extra_m,
+                report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
+
+        self.plan_checker = plan_checker(0.0)
+        self.plan_interior_checker = plan_checker(PLAN_LAG_ALLOWANCE_M)
+        #: Every model that must know the objects' poses and the allowed contacts.
+        self._scene_models = (self.ik, self.checker, self.plan_checker, self.plan_interior_checker)
         self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed,
                                     interior_checker=self.plan_interior_checker, endpoint_rad=PLAN_ENDPOINT_RAD)
         # The joints about to be sent are checked on the IK's model when the checker can judge its contacts:
@@ -368,13 +370,13 @@ class SafetyLayer:
 
     def set_object_pose(self, name: str, body_T_object: Pose) -> None:
         """Tell the collision models where an object is now (body frame)."""
-        for model in (self.ik, self.checker, self.plan_checker, self.plan_interior_checker):
+        for model in self._scene_models:
             model.set_object_pose(name, body_T_object)
 
     def set_allowed_contacts(self, object_names: Iterable[str]) -> None:
         """Objects the arm may touch: the grasp target while grasping, the held object (others stay obstacles)."""
         names = tuple(object_names)
-        for model in (self.ik, self.checker, self.plan_checker, self.plan_interior_checker):
+        for model in self._scene_models:
             model.set_excluded_objects(names)
         log.debug("safety: contacts allowed with %s", list(names) or "nothing")
 

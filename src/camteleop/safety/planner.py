@@ -24,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 from camteleop.config import SafetyConfig
 from camteleop.errors import DependencyError, InvalidInputError
 from camteleop.robots.base import NUM_ARM_JOINTS
-from camteleop.safety.collision import CollisionChecker, arm_vector
+from camteleop.safety.collision import CollisionChecker, arm_vector, segment_samples
 
 log = logging.getLogger(__name__)
 
@@ -195,11 +195,12 @@ class JointPlanner:
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
         buffer = np.zeros(NUM_ARM_JOINTS)
+        ends = (start.tolist(), goal.tolist())
 
         def valid(state: Any) -> bool:
             for i in range(NUM_ARM_JOINTS):
                 buffer[i] = state[i]
-            return self._checker_at(buffer, start, goal).is_valid(buffer, jaw_open_fraction)
+            return self._checker_at(buffer, ends).is_valid(buffer, jaw_open_fraction)
 
         setup.setStateValidityChecker(valid)
         info = setup.getSpaceInformation()
@@ -222,23 +223,27 @@ class JointPlanner:
         return [np.array([path.getState(k)[i] for i in range(NUM_ARM_JOINTS)])
                 for k in range(path.getStateCount())]
 
-    def _checker_at(self, q: NDArray[np.float64], start: NDArray[np.float64],
-                    goal: NDArray[np.float64]) -> CollisionChecker:
-        """The checker that decides at ``q``: ours near the start and the goal, the interior one between."""
-        if self.interior_checker is None or min(float(np.abs(q - start).max()),
-                                                float(np.abs(q - goal).max())) <= self.endpoint_rad:
+    def _checker_at(self, q: NDArray[np.float64], ends: tuple[list[float], list[float]]) -> CollisionChecker:
+        """The checker deciding at ``q``: ours within ``endpoint_rad`` of the start or the goal, else the interior one.
+
+        ``ends`` holds the start and the goal as lists: OMPL asks for every state it samples, and six float
+        comparisons cost a quarter of the numpy calls they replace.
+        """
+        if self.interior_checker is None:
             return self.checker
+        v, r = q.tolist(), self.endpoint_rad
+        for end in ends:
+            if all(abs(x - e) <= r for x, e in zip(v, end, strict=True)):
+                return self.checker
         return self.interior_checker
 
     def _dense_check(self, waypoints: list[NDArray[np.float64]], jaw_open_fraction: float) -> tuple[bool, float, str]:
         """Check every segment at ``check_step_rad``, each sample by :meth:`_checker_at` (the start apart)."""
-        start, goal = waypoints[0], waypoints[-1]
+        ends = (waypoints[0].tolist(), waypoints[-1].tolist())
         worst = self.checker.report_distance_m
         for a, b in itertools.pairwise(waypoints):
-            n = max(1, math.ceil(float(np.max(np.abs(b - a))) / self.check_step_rad))
-            for j in range(1, n + 1):
-                q = a + (b - a) * (j / n)
-                report = self._checker_at(q, start, goal).check(q, jaw_open_fraction)
+            for q in segment_samples(a, b, self.check_step_rad):
+                report = self._checker_at(q, ends).check(q, jaw_open_fraction)
                 if not report.ok:
                     return False, report.min_distance_m, report.reason
                 worst = min(worst, report.min_distance_m)
