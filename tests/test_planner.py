@@ -74,24 +74,6 @@ def test_plans_are_collision_free_when_checked_densely(checker: CollisionChecker
             assert checker.is_valid(traj.sample(t), 0.0)
 
 
-def test_a_path_keeps_the_interior_margin_away_from_its_ends(checker: CollisionChecker) -> None:
-    # Where the arm moves fast, servos lagging by different times cut a path's corners: the interior keeps more.
-    interior = CollisionChecker("tabletop", margin_m=0.03, report_distance_m=0.06)
-    ends = 0.15
-    planner = JointPlanner(checker, CFG, seed=7, interior_checker=interior, endpoint_rad=ends)
-    a, b = np.array(POST_LEFT), np.array(POST_RIGHT)
-    a[0] += 0.1  # the start 21 mm from the post
-    assert checker.distance(a, 0.0) < interior.margin_m  # the start itself may be nearer than the interior margin
-    result = planner.plan(a, b, 0.0)
-    assert result.ok, result.reason
-    assert result.trajectory is not None
-    dense = _dense(result.trajectory)
-    far = np.array([min(np.abs(q - a).max(), np.abs(q - b).max()) > ends for q in dense])
-    assert far.any() and (~far).any()
-    assert min(checker.distance(q, 0.0) for q in dense[far]) >= interior.margin_m
-    assert min(checker.distance(q, 0.0) for q in dense[~far]) >= checker.margin_m
-
-
 def test_time_parameterisation_respects_speed_and_acceleration(checker: CollisionChecker,
                                                               planner: JointPlanner) -> None:
     a, b = _hard_pairs(checker, planner, 2)[1]

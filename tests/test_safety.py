@@ -6,6 +6,7 @@ collision model), at the joints the physics reached, not at the commanded ones.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -135,9 +136,9 @@ class Run:
     def sent_q(self) -> np.ndarray:
         return np.array([d.sent.q_arm_rad for d in self.decisions if d.sent is not None])
 
-    def assert_safe(self) -> None:
+    def assert_safe(self, env_margin_m: float = CFG.collision_margin_m) -> None:
         assert self.penetrations == 0
-        assert self.env_min >= CFG.collision_margin_m - TOL_M, (self.env_min, self.closest)
+        assert self.env_min >= env_margin_m - TOL_M, (self.env_min, self.closest)
         assert self.self_min >= CFG.self_collision_margin_m - TOL_M, self.self_min
         assert self.env_min >= 0.0
         q = self.sent_q()
@@ -320,29 +321,40 @@ def test_estop_refusal_is_reported_not_raised(layer: SafetyLayer, robot: SimRobo
 
 
 def test_gripper_never_changes_on_rejected_or_missing_commands(layer: SafetyLayer, robot: SimRobot) -> None:
-    robot.reset(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)  # upside down over the table: opening swings the jaw into it
+    """Upside down over the table, opening fully would swing the jaw into it: the jaw opens as far as is clear
+    (never into the margin), then every further request is refused and missing or stale commands keep it."""
+    robot.reset(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)
     layer.resync()
     hold_open = ArmCommand(0.0, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL, reason="open")
-    run = Run(layer, robot)
-    for _ in range(30):
-        d = run.ticks(1, lambda t: ArmCommand(t, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL))
-        assert d.rejected_collision and "gripper_jaw" in d.reason
-    assert robot.state().gripper_open_fraction < 0.02
-    d = run.ticks(20, lambda t: None)
+    run = Run(layer, robot, PhysicsClearance(robot))
+    run.ticks(100, lambda t: ArmCommand(t, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL), measure_every=1)
+    sent = [d.sent.gripper_open_fraction for d in run.decisions if d.sent is not None]
+    assert len(sent) == 100
+    assert all(b >= a for a, b in itertools.pairwise(sent)), "the jaw only ever moves towards the request"
+    reach = sent[-1]
+    assert 0.1 < reach < 0.9, reach  # part of the way: the table stops the rest
+    assert all(d.gripper_refused or d.rejected_collision for d in run.decisions)
+    plateau = sent.index(reach)
+    assert plateau < 10
+    assert all(d.rejected_collision and "gripper_jaw" in d.reason for d in run.decisions[plateau + 1:])
+    assert layer.counters.rejected_collision == 100 - plateau - 1
+    assert robot.state().gripper_open_fraction == pytest.approx(reach, abs=0.03)
+    run.assert_safe(CFG.check_margin_m)  # the jaw kept the margin its swing is checked with (the IK's is wider)
+    run.ticks(20, lambda t: None)
     d = run.ticks(20, lambda t: hold_open)  # stale
-    assert d.held_stale
-    assert robot.state().gripper_open_fraction < 0.02
-    assert layer.counters.rejected_collision == 30
-    # Somewhere free, the same request is honoured (so the refusals above were not a broken gripper path).
+    assert d.held_stale and d.sent is not None and d.sent.gripper_open_fraction == reach
+    assert robot.state().gripper_open_fraction == pytest.approx(reach, abs=0.03)
+    # Somewhere free, the same request is honoured in one go (so the refusals above were not a broken path).
     robot.reset(READY_Q_RAD, 0.0)
     layer.resync()
     d = run.ticks(80, lambda t: ArmCommand(t, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL))  # stroke 0.65 s
     assert not d.rejected and robot.state().gripper_open_fraction > 0.9
+    assert not run.decisions[-80].gripper_refused
 
 
 def test_a_gripper_change_without_room_waits_while_the_arm_moves_away(layer: SafetyLayer, robot: SimRobot) -> None:
-    """Opening upside down over the table would swing the jaw into it: the arm still follows (up), the gripper
-    stays closed until the jaw has room, then opens."""
+    """Opening upside down over the table would swing the jaw into it: the arm still follows (up), the jaw opens
+    only as far as is clear until it has room, then opens fully."""
     robot.reset(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)
     layer.resync()
     hand = robot.state().body_T_hand
@@ -355,14 +367,16 @@ def test_a_gripper_change_without_room_waits_while_the_arm_moves_away(layer: Saf
     assert refused[0]
     first_open = refused.index(False)
     assert not any(refused[first_open:]), "once there is room the change goes through"
-    assert all(d.sent is not None and d.sent.gripper_open_fraction == 0.0 for d in moving[:first_open])
+    waiting = [d.sent.gripper_open_fraction for d in moving[:first_open] if d.sent is not None]
+    assert len(waiting) == first_open and max(waiting) < 1.0
+    assert all(b >= a for a, b in itertools.pairwise(waiting))
     hands = [d.sent.body_T_hand_target.translation[2] for d in moving[:first_open] if d.sent is not None]
     assert hands[-1] > hands[0] + 0.01, "the arm moved while the gripper waited"
     assert robot.state().body_T_hand.translation[2] > hand.translation[2] + 0.1
     assert robot.state().gripper_open_fraction > 0.9
     assert layer.counters.gripper_refused == first_open
     assert layer.counters.commands_rejected == first_open
-    run.assert_safe()
+    run.assert_safe(CFG.check_margin_m)  # the partly opened jaw near the table: the swing's margin
 
 
 def test_an_object_pushed_against_the_still_arm_does_not_freeze_it(layer: SafetyLayer, robot: SimRobot) -> None:

@@ -222,6 +222,27 @@ def test_position_servos_track_a_step_within_a_degree(fresh):
     assert state.body_T_hand.translation == pytest.approx(expected[:3, 3], abs=1e-6)
 
 
+def test_a_lagging_arm_stays_on_the_joint_path_it_was_sent_along(fresh):
+    """Every servo trails a ramp by the same time, so the lagging arm is where its command was a moment ago: on the
+    path the safety layer checked. (Servos lagging by 0.03-0.1 s cut a path's corners into the margin.)"""
+    fresh.set_arm_qpos(READY_Q_RAD, 0.0)
+    speed = np.array([0.6, -0.5, 0.7, 0.9, -0.8, 0.9])  # rad/s, within the joint speed limits
+    q0 = np.array(READY_Q_RAD)
+    lags, off_path = [], []
+    for k in range(1, 81):  # 0.8 s of 10 ms ticks, as the safety layer sends them
+        fresh.command(SafeCommand(q0 + speed * (k * 0.01), 0.0, fresh.time_s))
+        fresh.advance(0.01)
+        if k >= 40:  # past the start-up transient
+            behind = q0 + speed * (k * 0.01) - fresh.state().q_arm_rad
+            lags.append(behind / speed)
+            along = float(behind @ speed) / float(speed @ speed)
+            off_path.append(float(np.linalg.norm(behind - along * speed)))
+    lag_s = np.mean(lags, axis=0)
+    assert np.all((lag_s > 0.02) & (lag_s < 0.1)), lag_s
+    assert np.ptp(lag_s) < 0.01, lag_s  # the same for all six joints
+    assert max(off_path) < 0.005  # rad off the commanded line (0.04 with the old 0.03-0.1 s lags)
+
+
 def test_command_clips_to_joint_limits_and_says_so(fresh):
     q = np.array(READY_Q_RAD)
     cmd = SafeCommand(q, 1.0, 0.0, clamped=("speed",))

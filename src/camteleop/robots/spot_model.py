@@ -78,10 +78,14 @@ ARM_SELF_COLLISION_PAIRS: tuple[tuple[str, str], ...] = (
     ("arm_forearm", "arm_upper"), ("arm_forearm", "arm_sh0_housing"),
 )
 
-#: Position gains of the arm servos, N m / rad (sh0 ... wr1).
-ARM_KP: tuple[float, ...] = (600.0, 1000.0, 600.0, 150.0, 150.0, 100.0)
-#: Joint damping, N m s / rad (about critical with the gains and the arm's inertia).
-ARM_DAMPING: tuple[float, ...] = (60.0, 80.0, 35.0, 5.0, 5.0, 3.5)
+#: Joint damping, N m s / rad (sh0 ... wr1; near critical or above with the gains and the arm's inertia).
+ARM_DAMPING: tuple[float, ...] = (60.0, 80.0, 36.0, 9.0, 9.0, 6.0)
+#: How far every arm servo trails a steady ramp, seconds (damping / gain). The same for all six joints, so a
+#: lagging arm stays on the joint path it was sent along instead of cutting its corners into the margin (with
+#: 0.03-0.1 s per joint it came 4-5 mm closer to obstacles than the checked commands).
+ARM_SERVO_LAG_S = 0.06
+#: Position gains of the arm servos, N m / rad (damping / lag: 1000, 1333, 600, 150, 150, 100).
+ARM_KP: tuple[float, ...] = tuple(d / ARM_SERVO_LAG_S for d in ARM_DAMPING)
 #: Reflected rotor inertia, kg m^2 (stabilises the light wrist links at a 2 ms step).
 ARM_ARMATURE: tuple[float, ...] = (0.1, 0.1, 0.1, 0.02, 0.02, 0.02)
 #: Jaw servo gain, N m / rad, and its torque cap, N m: the grip torque is JAW_KP * closing error, at most
@@ -386,6 +390,7 @@ __all__ = [
     "ARM_DAMPING",
     "ARM_KP",
     "ARM_SELF_COLLISION_PAIRS",
+    "ARM_SERVO_LAG_S",
     "BODY_HEIGHT_M",
     "COLLISION_BITS",
     "GROUP_CLASS",

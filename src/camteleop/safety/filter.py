@@ -14,9 +14,10 @@
 5. speed limits: the IK reference moves at most ``max_linear_speed_m_s`` / ``max_angular_speed_rad_s`` per tick;
 6. collision-aware IK step (joint position, speed and acceleration limits, collision avoidance);
 7. collision check of the joints about to be sent (and the jaw it will have); NaN or colliding -> rejected;
-   a gripper change whose swing has no room is refused on its own (the arm moves with the jaw as it was, the
-   change waits for room); an arm that something else brought inside a margin (an object dropped against the
-   jaws) may move where no pair gets closer (``backing_away``), so it is not frozen there;
+   a gripper change whose swing has no room is refused on its own: the jaw goes as far as is clear (a jaw beside
+   a wall still opens enough to let go) or stays, the arm moves with it, the rest waits for room; an arm that
+   something else brought inside a margin (an object dropped against the jaws) may move where no pair gets
+   closer (``backing_away``), so it is not frozen there;
 8. send.
 
 A hold re-sends the last verified command: the arm settles there and the gripper keeps its target, so a
@@ -80,12 +81,6 @@ PLAN_MIN_SCALE = 0.5
 SPEED_SLACK = 1.02
 #: Planned paths keep the IK's collision margins less this, metres.
 PLAN_SLACK_M = 0.001
-#: ... and this much more away from their start and goal, where the arm moves fast: servos that lag by different
-#: times cut the corners of the checked path (the simulated arm passed 15 mm from a can that a path kept 19.6 mm
-#: from), metres. Near the ends (PLAN_ENDPOINT_RAD on every joint) the arm moves slowly, and the start may be at
-#: the IK's margin.
-PLAN_LAG_ALLOWANCE_M = 0.005
-PLAN_ENDPOINT_RAD = 0.15
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,8 +104,9 @@ class SafetyDecision:
         converging: Re-engaging: the arm is still closing in on the target at the limited re-engagement speed
             (after a tracking loss or a planned move), not yet following it.
         ik_failed: The IK found no step that satisfies the constraints.
-        gripper_refused: The gripper change would collide (the jaw's swing has no room there): the arm moved
-            with the gripper as it was; the change is tried again on the next command.
+        gripper_refused: The whole gripper change would collide (the jaw's swing has no room there): the jaw
+            moved only as far as is clear, or not at all, and the arm with it; the rest is tried again on the next
+            command.
         backing_away: The configuration sent is inside a margin, but the one before was too and no pair got
             closer (something came close to a still arm: it may move out).
         robot_unavailable: The robot did not answer (state or command).
@@ -336,18 +332,13 @@ class SafetyLayer:
                                         report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
         # Planned paths keep the IK's clearances (less a hair, so a start the IK left at its margin is valid);
         # the looser check margin only guards against what the IK's linearisation lets through.
-        def plan_checker(extra_m: float) -> CollisionChecker:
-            return CollisionChecker(
-                self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M + extra_m,
-                self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M + extra_m,
-                report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
-
-        self.plan_checker = plan_checker(0.0)
-        self.plan_interior_checker = plan_checker(PLAN_LAG_ALLOWANCE_M)
+        self.plan_checker = CollisionChecker(
+            self.ik.collision.scene, margin_m=cfg.collision_margin_m - PLAN_SLACK_M,
+            self_margin_m=cfg.self_collision_margin_m - PLAN_SLACK_M,
+            report_distance_m=max(cfg.detection_distance_m, 2 * cfg.check_margin_m))
         #: Every model that must know the objects' poses and the allowed contacts.
-        self._scene_models = (self.ik, self.checker, self.plan_checker, self.plan_interior_checker)
-        self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed,
-                                    interior_checker=self.plan_interior_checker, endpoint_rad=PLAN_ENDPOINT_RAD)
+        self._scene_models = (self.ik, self.checker, self.plan_checker)
+        self.planner = JointPlanner(self.plan_checker, cfg, seed=planner_seed)
         # The joints about to be sent are checked on the IK's model when the checker can judge its contacts:
         # the same check at the same margins, and the next IK step from those joints reuses the contacts.
         self._evaluate = self.ik.evaluate if self.checker.can_judge(self.ik.collision) else None
@@ -579,6 +570,35 @@ class SafetyLayer:
                       "do not get closer", report.reason)
         return report
 
+    def _jaw_reach(self, q: NDArray[np.float64], gripper_from: float, gripper_to: float) -> float:
+        """The farthest opening towards ``gripper_to`` that the jaw reaches clear at ``q``.
+
+        Walks :meth:`_jaw_ok`'s steps, then halves the step that failed three times (to 1/32 of the range).
+        ``gripper_from`` when even the jaw as it is has no room. Called once :meth:`_jaw_ok` has refused the
+        whole change: a jaw that cannot open fully beside a wall still opens far enough to let go of what it holds.
+        """
+        q_from = self._s.q_cmd
+        assert q_from is not None
+
+        def clear(jaw: float) -> bool:
+            report = self.checker.check(q, jaw)
+            return report.ok or self.checker.check_move(q_from, gripper_from, report, q, jaw).ok
+
+        steps = max(1, math.ceil(abs(gripper_to - gripper_from) / 0.25))
+        reach = gripper_from
+        for k in range(steps + 1):  # k = 0: the jaw as it is, at q
+            jaw = gripper_from + (gripper_to - gripper_from) * k / steps
+            if not clear(jaw):
+                if k == 0:
+                    return gripper_from
+                lo, hi = reach, jaw
+                for _ in range(3):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if clear(mid) else (lo, mid)
+                return lo
+            reach = jaw
+        return reach
+
     def _checked_hand_rt(self) -> RT:
         """``body_T_hand`` of the joints :meth:`_jaw_ok` checked last (at the jaw's target)."""
         if self._evaluate is None:
@@ -594,22 +614,33 @@ class SafetyLayer:
             return self._hold(now_s, cmd.reason or "the command holds")
         report = self._jaw_ok(s.q_cmd, s.gripper, want)
         if not report.ok:
-            self._log("collision", logging.WARNING, "safety: gripper change rejected: %s", report.reason)
-            return self._hold(now_s, f"rejected: gripper change collides ({report.reason})", rejected_collision=True,
-                              min_clearance_m=report.min_distance_m)
+            reach = self._jaw_reach(s.q_cmd, s.gripper, want)
+            if reach == s.gripper:
+                self._log("collision", logging.WARNING, "safety: gripper change rejected: %s", report.reason)
+                return self._hold(now_s, f"rejected: gripper change collides ({report.reason})",
+                                  rejected_collision=True, min_clearance_m=report.min_distance_m)
+            s.gripper = self._refuse_gripper(report, {}, reach)
+            return self._hold(now_s, f"gripper moved part of the way ({report.reason})", gripper_refused=True)
         s.gripper = want
         return self._hold(now_s, cmd.reason or "the command holds; gripper changed",
                           min_clearance_m=report.min_distance_m, backing_away=report.backing_away)
 
-    def _refuse_gripper(self, report: CollisionReport, flags: dict[str, Any]) -> float:
-        """Keep the jaw as it is: its swing has no room (``report``); returns the opening kept.
+    def _refuse_gripper(self, report: CollisionReport, flags: dict[str, Any], reach: float | None = None) -> float:
+        """The jaw's swing has no room (``report``): keep it as it is, or move it to ``reach``; returns the opening.
 
-        The arm still moves (so the operator can make room); the change is tried again with the next command.
+        The arm still moves (so the operator can make room); the rest of the change is tried again with the next
+        command.
         """
-        self._log("gripper", logging.WARNING, "safety: gripper change refused (%s); the arm moves with the gripper "
-                  "as it was", report.reason)
+        kept = self._s.gripper
+        if reach is None or reach == kept:
+            self._log("gripper", logging.WARNING, "safety: gripper change refused (%s); the arm moves with the "
+                      "gripper as it was", report.reason)
+        else:
+            self._log("gripper", logging.WARNING, "safety: gripper change refused (%s); the jaw goes only as far "
+                      "as is clear, %.2f -> %.2f", report.reason, kept, reach)
+            kept = reach
         flags["gripper_refused"] = True
-        return self._s.gripper
+        return kept
 
     def _rate_limit(self, goal: Pose, mode: str, speed_m_s: float) -> tuple[RT, bool]:
         """Move the reference from the commanded hand pose towards the goal by at most one tick of speed."""
@@ -649,7 +680,7 @@ class SafetyLayer:
         if gripper != s.gripper:
             swing = self._jaw_ok(s.q_cmd, s.gripper, gripper)
             if not swing.ok:
-                gripper = self._refuse_gripper(swing, flags)
+                gripper = self._refuse_gripper(swing, flags, self._jaw_reach(s.q_cmd, s.gripper, gripper))
         measured = self._state
         step = self.ik.step(s.q_cmd, gripper, ref, mode, s.dq_prev,
                             q_measured_rad=None if measured is None else measured.q_arm_rad,

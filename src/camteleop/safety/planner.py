@@ -5,8 +5,6 @@ checker's margin, validity-checked by OMPL at ``plan_resolution`` of the space's
 with a trapezoidal velocity profile per straight segment (the arm stops at each waypoint, so the commanded
 motion is exactly the checked straight segments) within every joint's speed and acceleration limits, and
 checked again densely before it is handed out. A straight start-goal segment that is already free skips OMPL.
-An optional second checker with a larger margin decides away from the start and the goal, where the arm moves
-fast and its servos' lag cuts the path's corners.
 """
 
 from __future__ import annotations
@@ -160,17 +158,10 @@ class JointPlanner:
         checker: The collision checker (its margin decides validity).
         config: Safety settings (timeout, resolution, speed and acceleration limits).
         seed: OMPL's random seed (set once per process, before the first plan), for reproducible runs.
-        interior_checker: Decides validity away from the start and the goal (more than ``endpoint_rad`` from both
-            on some joint), where the arm moves fast: a larger margin there covers the servos' lag, which cuts
-            the corners of a path. None: ``checker`` everywhere.
-        endpoint_rad: How far from the start and the goal ``checker`` still decides, radians (largest joint).
     """
 
-    def __init__(self, checker: CollisionChecker, config: SafetyConfig | None = None, seed: int | None = None,
-                 interior_checker: CollisionChecker | None = None, endpoint_rad: float = 0.15) -> None:
+    def __init__(self, checker: CollisionChecker, config: SafetyConfig | None = None, seed: int | None = None) -> None:
         self.checker = checker
-        self.interior_checker = interior_checker
-        self.endpoint_rad = float(endpoint_rad)
         self.config = config if config is not None else SafetyConfig()
         _, _, ou = _import_ompl()
         ou.setLogLevel(ou.LogLevel.LOG_WARN)
@@ -195,12 +186,12 @@ class JointPlanner:
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
         buffer = np.zeros(NUM_ARM_JOINTS)
-        ends = (start.tolist(), goal.tolist())
+        is_valid = self.checker.is_valid
 
         def valid(state: Any) -> bool:
             for i in range(NUM_ARM_JOINTS):
                 buffer[i] = state[i]
-            return self._checker_at(buffer, ends).is_valid(buffer, jaw_open_fraction)
+            return is_valid(buffer, jaw_open_fraction)
 
         setup.setStateValidityChecker(valid)
         info = setup.getSpaceInformation()
@@ -223,27 +214,12 @@ class JointPlanner:
         return [np.array([path.getState(k)[i] for i in range(NUM_ARM_JOINTS)])
                 for k in range(path.getStateCount())]
 
-    def _checker_at(self, q: NDArray[np.float64], ends: tuple[list[float], list[float]]) -> CollisionChecker:
-        """The checker deciding at ``q``: ours within ``endpoint_rad`` of the start or the goal, else the interior one.
-
-        ``ends`` holds the start and the goal as lists: OMPL asks for every state it samples, and six float
-        comparisons cost a quarter of the numpy calls they replace.
-        """
-        if self.interior_checker is None:
-            return self.checker
-        v, r = q.tolist(), self.endpoint_rad
-        for end in ends:
-            if all(abs(x - e) <= r for x, e in zip(v, end, strict=True)):
-                return self.checker
-        return self.interior_checker
-
     def _dense_check(self, waypoints: list[NDArray[np.float64]], jaw_open_fraction: float) -> tuple[bool, float, str]:
-        """Check every segment at ``check_step_rad``, each sample by :meth:`_checker_at` (the start apart)."""
-        ends = (waypoints[0].tolist(), waypoints[-1].tolist())
+        """Check every segment at ``check_step_rad`` (the start apart)."""
         worst = self.checker.report_distance_m
         for a, b in itertools.pairwise(waypoints):
             for q in segment_samples(a, b, self.check_step_rad):
-                report = self._checker_at(q, ends).check(q, jaw_open_fraction)
+                report = self.checker.check(q, jaw_open_fraction)
                 if not report.ok:
                     return False, report.min_distance_m, report.reason
                 worst = min(worst, report.min_distance_m)
