@@ -338,6 +338,9 @@ def test_gripper_never_changes_on_rejected_or_missing_commands(layer: SafetyLaye
     assert plateau < 10
     assert all(d.rejected_collision and "gripper_jaw" in d.reason for d in run.decisions[plateau + 1:])
     assert layer.counters.rejected_collision == 100 - plateau - 1
+    # The refused openings (into the table) are not counted as clearances of what was sent.
+    assert min(d.min_clearance_m for d in run.decisions[plateau + 1:]) < 0.0
+    assert layer.counters.min_clearance_m >= CFG.check_margin_m
     assert robot.state().gripper_open_fraction == pytest.approx(reach, abs=0.03)
     run.assert_safe(CFG.check_margin_m)  # the jaw kept the margin its swing is checked with (the IK's is wider)
     run.ticks(20, lambda t: None)

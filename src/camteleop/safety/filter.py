@@ -94,8 +94,8 @@ class SafetyDecision:
         sent: The command the robot accepted (after its own clipping), or None.
         reason: Why, in words.
         target: The target after the workspace clamp (body frame), or None.
-        min_clearance_m: Clearance of the configuration sent (capped at the checker's report distance; NaN
-            when nothing new was checked).
+        min_clearance_m: Clearance of the configuration sent, or of the one refused when ``rejected`` (capped at
+            the checker's report distance; NaN when nothing new was checked).
         clamped_workspace, clamped_speed, clamped_joint_limits: A limit changed the target or the step.
         rejected_collision, rejected_nan: The command was refused and the arm held.
         held_stale, held_no_command, held_reengaging: Why the arm held without refusing anything.
@@ -408,7 +408,7 @@ class SafetyLayer:
             c["followed"] += 1
         if decision.sent is not None:
             c["commands_sent"] += 1
-        if math.isfinite(decision.min_clearance_m):
+        if math.isfinite(decision.min_clearance_m) and not decision.rejected:  # a refused one was not sent
             self._min_clearance = min(self._min_clearance, decision.min_clearance_m)
         self._last_decision = decision
         return decision

@@ -195,7 +195,8 @@ class RunRecorder:
         run, t, decision = self.run, record.t_s, record.decision
         if latency_ms is not None:
             run.latency_ms.append(latency_ms)
-        if decision.sent is not None and np.isfinite(decision.min_clearance_m):  # a rejected one never moved
+        if decision.sent is not None and not decision.rejected and np.isfinite(decision.min_clearance_m):
+            # a refused configuration was not sent (the hold re-sent the last verified one)
             run.min_clearance_m = min(run.min_clearance_m, decision.min_clearance_m)
         run.commands_sent += decision.sent is not None
         run.commands_held += decision.held
