@@ -322,7 +322,7 @@ def test_estop_refusal_is_reported_not_raised(layer: SafetyLayer, robot: SimRobo
 
 def test_gripper_never_changes_on_rejected_or_missing_commands(layer: SafetyLayer, robot: SimRobot) -> None:
     """Upside down over the table, opening fully would swing the jaw into it: the jaw opens as far as is clear
-    (never into the margin), then every further request is refused and missing or stale commands keep it."""
+    (never into the checker's margin), then every further request is refused and missing or stale commands keep it."""
     robot.reset(UPSIDE_DOWN_OVER_TABLE_Q, 0.0)
     layer.resync()
     hold_open = ArmCommand(0.0, None, 1.0, CommandSource.MANUAL, ControlMode.MANUAL, reason="open")
