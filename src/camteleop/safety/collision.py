@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import operator
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,17 +69,6 @@ def arm_vector(q_arm_rad: ArrayLike, name: str = "q_arm_rad") -> NDArray[np.floa
     if q.shape != (NUM_ARM_JOINTS,):
         raise InvalidInputError(f"{name} must hold {NUM_ARM_JOINTS} joint angles {ARM_JOINT_NAMES}, got {q.size}")
     return q
-
-
-def segment_samples(a: NDArray[np.float64], b: NDArray[np.float64],
-                    max_step_rad: float) -> Iterator[NDArray[np.float64]]:
-    """The points of the segment ``a`` -> ``b`` that a dense check visits (``a`` itself not among them).
-
-    Evenly spaced up to and including ``b``, no joint moving more than ``max_step_rad`` between two.
-    """
-    n = max(1, math.ceil(float(np.max(np.abs(b - a))) / max_step_rad))
-    for k in range(1, n + 1):
-        yield a + (b - a) * (k / n)
 
 
 class CollisionModel:
@@ -558,9 +547,10 @@ class CollisionChecker:
         a, b = arm_vector(q_from, "q_from"), arm_vector(q_to, "q_to")
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             return CollisionReport(False, math.nan, None, "non-finite joints")
+        n = max(1, math.ceil(float(np.max(np.abs(b - a))) / max_step_rad))
         worst = CollisionReport(True, self.report_distance_m)
-        for q in segment_samples(a, b, max_step_rad):
-            report = self.check(q, jaw_open_fraction)
+        for k in range(1, n + 1):
+            report = self.check(a + (b - a) * (k / n), jaw_open_fraction)
             if not report.ok:
                 return report
             if report.min_distance_m < worst.min_distance_m:
@@ -599,5 +589,4 @@ __all__ = [
     "CollisionModel",
     "CollisionReport",
     "arm_vector",
-    "segment_samples",
 ]

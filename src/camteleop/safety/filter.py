@@ -83,6 +83,16 @@ SPEED_SLACK = 1.02
 PLAN_SLACK_M = 0.001
 
 
+#: A moving jaw's swing is checked at least this often, as a share of its range.
+JAW_SWING_STEP = 0.25
+
+
+def _swing(gripper_from: float, gripper_to: float) -> list[float]:
+    """The openings a swing from ``gripper_from`` to ``gripper_to`` is checked at, both ends included."""
+    steps = max(1, math.ceil(abs(gripper_to - gripper_from) / JAW_SWING_STEP))
+    return [gripper_from + (gripper_to - gripper_from) * k / steps for k in range(steps + 1)]
+
+
 @dataclass(frozen=True, eq=False)
 class SafetyDecision:
     """What the safety layer did in one tick, and why.
@@ -545,7 +555,7 @@ class SafetyLayer:
     # ---- tick parts -------------------------------------------------------------------------------------
 
     def _jaw_ok(self, q: NDArray[np.float64], gripper_from: float, gripper_to: float) -> CollisionReport:
-        """Check ``q`` with the jaw at its target and, if it moves, along the way (every 0.25 of the range).
+        """Check ``q`` with the jaw at its target and, if it moves, along the way (:func:`_swing`).
 
         A configuration inside a margin passes when it backs away from the last one sent
         (:meth:`~camteleop.safety.collision.CollisionChecker.check_move`).
@@ -557,14 +567,10 @@ class SafetyLayer:
             report = self.checker.check_move(q_from, gripper_from, report, q, gripper_to)
         if not report.ok or abs(gripper_to - gripper_from) < 1e-6:
             return report
-        steps = max(1, math.ceil(abs(gripper_to - gripper_from) / 0.25))
-        for k in range(steps):
-            jaw = gripper_from + (gripper_to - gripper_from) * k / steps
-            mid = self.checker.check(q, jaw)
+        for jaw in _swing(gripper_from, gripper_to)[:-1]:  # the target was checked above
+            mid = self._jaw_at(q, gripper_from, jaw)
             if not mid.ok:
-                mid = self.checker.check_move(q_from, gripper_from, mid, q, jaw)
-                if not mid.ok:
-                    return mid
+                return mid
         if report.backing_away:
             self._log("backing", logging.WARNING, "safety: the arm is already too close (%s); accepting moves that "
                       "do not get closer", report.reason)
@@ -577,17 +583,11 @@ class SafetyLayer:
         ``gripper_from`` when even the jaw as it is has no room. Called once :meth:`_jaw_ok` has refused the
         whole change: a jaw that cannot open fully beside a wall still opens far enough to let go of what it holds.
         """
-        q_from = self._s.q_cmd
-        assert q_from is not None
-
         def clear(jaw: float) -> bool:
-            report = self.checker.check(q, jaw)
-            return report.ok or self.checker.check_move(q_from, gripper_from, report, q, jaw).ok
+            return self._jaw_at(q, gripper_from, jaw).ok
 
-        steps = max(1, math.ceil(abs(gripper_to - gripper_from) / 0.25))
         reach = gripper_from
-        for k in range(steps + 1):  # k = 0: the jaw as it is, at q
-            jaw = gripper_from + (gripper_to - gripper_from) * k / steps
+        for k, jaw in enumerate(_swing(gripper_from, gripper_to)):  # k = 0: the jaw as it is, at q
             if not clear(jaw):
                 if k == 0:
                     return gripper_from
@@ -598,6 +598,13 @@ class SafetyLayer:
                 return lo
             reach = jaw
         return reach
+
+    def _jaw_at(self, q: NDArray[np.float64], gripper_from: float, jaw: float) -> CollisionReport:
+        """``q`` with the jaw at ``jaw``, or a way out when the last command sent was already too close."""
+        q_from = self._s.q_cmd
+        assert q_from is not None
+        report = self.checker.check(q, jaw)
+        return report if report.ok else self.checker.check_move(q_from, gripper_from, report, q, jaw)
 
     def _checked_hand_rt(self) -> RT:
         """``body_T_hand`` of the joints :meth:`_jaw_ok` checked last (at the jaw's target)."""
@@ -619,8 +626,9 @@ class SafetyLayer:
                 self._log("collision", logging.WARNING, "safety: gripper change rejected: %s", report.reason)
                 return self._hold(now_s, f"rejected: gripper change collides ({report.reason})",
                                   rejected_collision=True, min_clearance_m=report.min_distance_m)
-            s.gripper = self._refuse_gripper(report, {}, reach)
-            return self._hold(now_s, f"gripper moved part of the way ({report.reason})", gripper_refused=True)
+            flags: dict[str, Any] = {}
+            s.gripper = self._refuse_gripper(report, flags, reach)
+            return self._hold(now_s, f"gripper moved part of the way ({report.reason})", **flags)
         s.gripper = want
         return self._hold(now_s, cmd.reason or "the command holds; gripper changed",
                           min_clearance_m=report.min_distance_m, backing_away=report.backing_away)

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from camteleop.config import SafetyConfig
 from camteleop.errors import DependencyError, InvalidInputError
 from camteleop.robots.base import NUM_ARM_JOINTS
-from camteleop.safety.collision import CollisionChecker, arm_vector, segment_samples
+from camteleop.safety.collision import CollisionChecker, arm_vector
 
 log = logging.getLogger(__name__)
 
@@ -185,8 +185,8 @@ class JointPlanner:
             bounds.setHigh(i, float(self.upper_rad[i]))
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
-        buffer = np.zeros(NUM_ARM_JOINTS)
         is_valid = self.checker.is_valid
+        buffer = np.zeros(NUM_ARM_JOINTS)
 
         def valid(state: Any) -> bool:
             for i in range(NUM_ARM_JOINTS):
@@ -218,11 +218,10 @@ class JointPlanner:
         """Check every segment at ``check_step_rad`` (the start apart)."""
         worst = self.checker.report_distance_m
         for a, b in itertools.pairwise(waypoints):
-            for q in segment_samples(a, b, self.check_step_rad):
-                report = self.checker.check(q, jaw_open_fraction)
-                if not report.ok:
-                    return False, report.min_distance_m, report.reason
-                worst = min(worst, report.min_distance_m)
+            report = self.checker.check_segment(a, b, jaw_open_fraction, max_step_rad=self.check_step_rad)
+            if not report.ok:
+                return False, report.min_distance_m, report.reason
+            worst = min(worst, report.min_distance_m)
         return True, worst, ""
 
     def plan(self, q_start_rad: ArrayLike, q_goal_rad: ArrayLike, jaw_open_fraction: float) -> PlanResult:
