@@ -17,7 +17,7 @@ def test_bench_control_reports_every_figure_of_a_short_run() -> None:
         assert 0.0 < t["p50"] <= t["p99"] <= t["max"], key
     assert r["safety_tick_ms"]["n"] == 120
     checks = r["collision_checks_per_s"]
-    assert checks["is_valid"] > 0 and checks["check_with_distance"] > 0
+    assert checks["is_valid"] > 0 and checks["check_with_distance"] > 0 and checks["mujoco_calls_only"] > 0
     assert 0.0 < checks["random_free_fraction"] < 1.0  # random joints: some collide, some are free
     assert r["sim"]["realtime_factor"] > 0.0
     assert r["decisions"]["ticks"] == 120 and r["decisions"]["rejected_collision"] == 0

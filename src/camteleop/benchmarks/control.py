@@ -154,6 +154,37 @@ def _rate(fn: Callable[[np.ndarray], Any], qs: list[np.ndarray], repeats: int = 
     return round(best, 0)
 
 
+def _mujoco_only(checker: Any) -> Callable[[np.ndarray], Any]:
+    """The two MuJoCo calls of a yes/no check with nothing around them, on a model like the checker's lean one.
+
+    Its rate is the ceiling for any checker that calls MuJoCo once per configuration, at this moment of the machine.
+    """
+    from camteleop.mjrender import import_mujoco
+    from camteleop.safety.collision import _MIN_CONTACT_M, CollisionModel
+
+    mujoco = import_mujoco()
+    col = checker.collision
+    lean = CollisionModel(checker.scene, contact_distance_m=max(checker.margin_m, _MIN_CONTACT_M),
+                          self_contact_distance_m=max(checker.self_margin_m, _MIN_CONTACT_M))
+    for name in col.object_names:
+        lean.set_object_pose(name, col.object_pose(name))
+    lean.set_excluded_objects(col.excluded_objects)
+    lean.set_configuration(np.zeros(len(col.arm_qadr)), 0.0)
+    model, data = lean.model, lean.data
+    first = int(lean.arm_qadr[0])
+    if not np.array_equal(lean.arm_qadr, np.arange(first, first + len(lean.arm_qadr))):
+        raise AssertionError("the arm joints are expected first and contiguous in qpos")
+    qpos_arm = data.qpos[first:first + len(lean.arm_qadr)]  # a view: the cheapest write
+    kinematics, collision = mujoco.mj_kinematics, mujoco.mj_collision
+
+    def calls(q: np.ndarray) -> None:
+        qpos_arm[:] = q
+        kinematics(model, data)
+        collision(model, data)
+
+    return calls
+
+
 def _check_rate(layer: Any, sent_q: list[np.ndarray], seed: int) -> dict[str, float]:
     checker = layer.checker
     rng = np.random.default_rng(seed)
@@ -164,6 +195,7 @@ def _check_rate(layer: Any, sent_q: list[np.ndarray], seed: int) -> dict[str, fl
     mixed = path_q + free
     return {
         "is_valid": _rate(lambda q: checker.is_valid(q, 0.0), mixed),
+        "mujoco_calls_only": _rate(_mujoco_only(checker), mixed),
         "is_valid_random_any": _rate(lambda q: checker.is_valid(q, 0.0), random_q),
         "check_with_distance": _rate(lambda q: checker.check(q, 0.0), mixed),
         "configurations": len(mixed),
