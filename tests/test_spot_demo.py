@@ -64,7 +64,7 @@ def test_demo_on_spot_places_the_can(server, credentials, tmp_path, mode):
         # Detection on the served segmentation, our check of the plan, then Spot's own PickObjectInImage.
         stages = [g["stage"] for g in summary["grasps"]]
         assert "spot_grasp" in stages and "succeeded" in stages, summary["grasps"]
-    if summary["placed"] != ["chips_can"]:  # live on wall time: say where the can went (one CI run in 24 missed)
+    if summary["placed"] != ["chips_can"]:  # live on wall time: say where the can went (one manual run in 34 missed)
         can = server.robot.call(lambda sim: sim.object_pose("chips_can")).translation.round(3).tolist()
         pytest.fail(json.dumps({"can_body_m": can, **{k: summary[k] for k in (
             "duration_s", "operator_finished", "grasps", "mode_events", "ee_error_m", "commands_held")}}))
