@@ -169,18 +169,11 @@ def _mujoco_only(checker: Any) -> Callable[[np.ndarray], Any]:
     for name in col.object_names:
         lean.set_object_pose(name, col.object_pose(name))
     lean.set_excluded_objects(col.excluded_objects)
-    lean.set_configuration(np.zeros(len(col.arm_qadr)), 0.0)
-    model, data, arm = lean.model, lean.data, lean.arm_qadr
-    first = int(arm[0])
-    contiguous = bool(np.array_equal(arm, np.arange(first, first + len(arm))))
-    qpos_arm = data.qpos[first:first + len(arm)] if contiguous else None  # a view: the cheapest write
+    model, data, arm = lean.model, lean.data, lean.arm_q
     kinematics, collision = mujoco.mj_kinematics, mujoco.mj_collision
 
     def calls(q: np.ndarray) -> None:
-        if qpos_arm is None:
-            data.qpos[arm] = q
-        else:
-            qpos_arm[:] = q
+        data.qpos[arm] = q
         kinematics(model, data)
         collision(model, data)
 

@@ -101,10 +101,11 @@ class CollisionModel:
         self.data: Any = mujoco.MjData(self.model)
         m = self.model
         self.arm_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ARM_JOINT_NAMES])
-        # A slice writes qpos faster than an index array (the arm joints come first in the model).
+        #: Index of the arm joints into ``qpos``: a slice when they are contiguous (it writes faster than an index
+        #: array; the arm joints come first in the model).
         first = int(self.arm_qadr[0])
         contiguous = bool(np.array_equal(self.arm_qadr, np.arange(first, first + NUM_ARM_JOINTS)))
-        self._arm_q: Any = slice(first, first + NUM_ARM_JOINTS) if contiguous else self.arm_qadr
+        self.arm_q: Any = slice(first, first + NUM_ARM_JOINTS) if contiguous else self.arm_qadr
         self.arm_dofadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in ARM_JOINT_NAMES])
         self.jaw_qadr = int(m.jnt_qposadr[m.joint(SPOT_JAW_JOINT.name).id])
         self.jaw_dofadr = int(m.jnt_dofadr[m.joint(SPOT_JAW_JOINT.name).id])
@@ -236,7 +237,7 @@ class CollisionModel:
                           data: Any = None) -> None:
         """Write joints into ``data`` (default: this model's) and run the kinematics (no collision yet)."""
         d = self.data if data is None else data
-        d.qpos[self._arm_q] = q_arm_rad
+        d.qpos[self.arm_q] = q_arm_rad
         d.qpos[self.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
         self._mujoco.mj_kinematics(self.model, d)
 
@@ -328,7 +329,7 @@ class CollisionChecker:
                                     f"{len(self._lower_list)}")
         self._model = self.collision.model
         self._fast_model = self._fast.model
-        self._fast_qpos_arm = self._fast_data.qpos[self._fast._arm_q]  # a view when the arm joints are contiguous
+        self._fast_qpos_arm = self._fast_data.qpos[self._fast.arm_q]  # a view when the arm joints are contiguous
         if not np.shares_memory(self._fast_qpos_arm, self._fast_data.qpos):
             self._fast_qpos_arm = None
         self._fast_jaw = math.nan  # jaw opening the fast model has (NaN: not set)

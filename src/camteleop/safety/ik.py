@@ -505,7 +505,7 @@ class CollisionAwareIK:
 
     def _load(self, q_arm: NDArray[np.float64], jaw_open_fraction: float) -> None:
         col = self.collision
-        self._q[col._arm_q] = q_arm
+        self._q[col.arm_q] = q_arm
         self._q[col.jaw_qadr] = JAW_OPEN_RAD * min(max(jaw_open_fraction, 0.0), 1.0)
         q_bytes = self._q.tobytes()
         if self._evaluated is not None and self._evaluated[0] != q_bytes:
